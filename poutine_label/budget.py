@@ -35,7 +35,15 @@ def load_tokenizer(model: str) -> Any:
 
 def prompt_tokens(prepared: PreparedPrompt, tokenizer: Any | None = None) -> dict[str, Any]:
     images = [
-        {"camera": i.camera, "t_s": i.t_s, "width": i.size[0], "height": i.size[1], "tokens": i.tokens}
+        {
+            "camera": i.camera,
+            "t_s": i.t_s,
+            "native_width": i.native_size[0],
+            "native_height": i.native_size[1],
+            "width": i.size[0],
+            "height": i.size[1],
+            "tokens": i.tokens,
+        }
         for i in prepared.images
     ]
     image_tokens = prepared.image_tokens
@@ -62,6 +70,14 @@ def prompt_tokens(prepared: PreparedPrompt, tokenizer: Any | None = None) -> dic
     out["text_tokens"] = text_tokens
     out["total_tokens"] = text_tokens + sum(i.tokens for i in prepared.images)
     return out
+
+
+def sizes_summary(sizes: Iterable[str]) -> str:
+    """``476x532 + 23 x 230x256``: distinct W x H sizes in first-seen order, with their counts."""
+    counts: dict[str, int] = {}
+    for size in sizes:
+        counts[size] = counts.get(size, 0) + 1
+    return " + ".join(size if n == 1 else f"{n} x {size}" for size, n in counts.items())
 
 
 # A compact answer: the JSON skeleton is about 150 tokens with Qwen's tokenizer and a 100-word
@@ -138,6 +154,7 @@ def token_budget(
             report.per_frame.append(
                 {
                     "key": str(item.key),
+                    "images_wxh": [f"{i['width']}x{i['height']}" for i in counts["images"]],
                     "image_tokens": counts["image_tokens"],
                     "text_tokens": counts["text_tokens"],
                     "prompt_tokens": counts["total_tokens"],

@@ -1,11 +1,18 @@
 """Image preparation: the paper's resize policy, decode-to-size, and Qwen2.5-VL token arithmetic.
 
-The paper (section 4) resizes the current frame's front view to 532 x 476 px and limits every other
-image to at most 256 x 256 px before asking the 72B model. :class:`ImagePolicy` holds those sizes (as
-width x height) and turns a view into a :class:`Resize`; image sources decode straight to that size
-where the codec allows it (JPEG DCT scaling: libjpeg-turbo's M/8 steps through simplejpeg, else
-Pillow's draft mode), so a 972 x 1079 camera never exists at full size in memory when a 256 px
-thumbnail is wanted.
+The paper (section 4) writes image sizes as H x W: "a maximum resolution of H x W = 512 x 512" from
+"1208 x 1928 (CoVLA) and 1079 x 972 pixels (WOD-E2E)", and for the labeller "front-view images from
+the current frame were resized to 532 x 476 px, while all other images were limited to at most
+256 x 256 px". 532 x 476 (H x W) is exactly what Qwen2.5-VL's ``smart_resize`` gives a 1079 x 972
+WOD-E2E front camera under a 512 x 512 = 262,144-pixel budget (19 x 17 patches of 28 px, aspect
+kept). So :class:`ImagePolicy` holds a *pixel budget* for the current front view (aspect kept,
+sides multiples of 28, never upscaled: a CoVLA 1928 x 1208 (W x H) frame becomes 644 x 392) and a
+bounding box for every other view (longer side at most 256, aspect kept). Sizes in code are
+(width, height), as Pillow's are.
+
+Image sources decode straight to the target size where the codec allows it (JPEG DCT scaling:
+libjpeg-turbo's M/8 steps through simplejpeg, else Pillow's draft mode), so a 972 x 1079 camera
+never exists at full size in memory when a 256 px thumbnail is wanted.
 
 ``image_tokens`` follows the ``smart_resize`` rule of the Qwen2-VL image processor: sides rounded
 to multiples of 28 within [min_pixels, max_pixels], one token per 28 x 28 patch group.
@@ -31,35 +38,99 @@ QWEN_MIN_PIXELS = 56 * 56
 QWEN_MAX_PIXELS = 28 * 28 * 1280  # the Qwen2.5-VL image processor's default cap
 
 
+DEFAULT_CURRENT_FRONT_PIXELS = 512 * 512
+DEFAULT_OTHER_MAX = (256, 256)
+
+
 @dataclass(frozen=True, slots=True)
 class Resize:
-    """``exact``: resize to (width, height). ``fit``: shrink to fit inside it, keeping aspect ratio."""
+    """How one view is sized; every mode keeps the image at or below its native size.
 
-    mode: Literal["exact", "fit"]
-    width: int
-    height: int
+    * ``exact``: (width, height) as given (used once the output size is known);
+    * ``fit``: shrink to fit inside (width, height), aspect kept;
+    * ``pixels``: Qwen2.5-VL's ``smart_resize`` under a budget of ``max_pixels`` (aspect kept,
+      both sides multiples of ``factor``), never upscaled.
+    """
+
+    mode: Literal["exact", "fit", "pixels"]
+    width: int = 0
+    height: int = 0
+    max_pixels: int = 0
+    factor: int = QWEN_FACTOR
+
+    @classmethod
+    def pixels(cls, max_pixels: int, factor: int = QWEN_FACTOR) -> Resize:
+        return cls("pixels", max_pixels=max_pixels, factor=factor)
 
     def output_size(self, native_w: int, native_h: int) -> tuple[int, int]:
         if self.mode == "exact":
             return self.width, self.height
+        if self.mode == "pixels":
+            return budget_size(native_w, native_h, self.max_pixels, self.factor)
         scale = min(self.width / native_w, self.height / native_h, 1.0)
         return max(1, round(native_w * scale)), max(1, round(native_h * scale))
 
 
+def budget_size(width: int, height: int, max_pixels: int, factor: int = QWEN_FACTOR) -> tuple[int, int]:
+    """(width, height) of a ``width x height`` image under a pixel budget, as Qwen2.5-VL sizes it.
+
+    ``smart_resize`` with ``max_pixels`` (and no minimum), except that a side it would round *up*
+    past the native size is rounded down to a multiple of ``factor`` instead (a side shorter than
+    one patch stays as it is): the labeller never sees interpolated pixels that were not recorded.
+    972 x 1079 -> 476 x 532; 1928 x 1208 -> 644 x 392 (both at 512 x 512 pixels).
+    """
+    h, w = smart_resize(height, width, factor=factor, min_pixels=factor * factor, max_pixels=max_pixels)
+
+    def cap(side: int, native: int) -> int:
+        if side <= native:
+            return side
+        return native if native < factor else (native // factor) * factor
+
+    return cap(w, width), cap(h, height)
+
+
 @dataclass(frozen=True, slots=True)
 class ImagePolicy:
-    """Sizes (width x height) for the current front view and for every other view."""
+    """The labeller's image sizes: a pixel budget for the current front view, a box for the others.
 
-    current_front: tuple[int, int] = (532, 476)
-    other_max: tuple[int, int] = (256, 256)
+    ``current_front_pixels``: the current frame's front view goes through :func:`budget_size`
+    (the paper: 512 x 512 = 262,144 pixels, which makes WOD-E2E's 972 x 1079 front camera 476 x 532
+    (W x H), the paper's "532 x 476 px" read as H x W). ``other_max``: every other view is shrunk to
+    fit inside (width, height), aspect kept (the paper: 256 x 256).
+    """
+
+    current_front_pixels: int = DEFAULT_CURRENT_FRONT_PIXELS
+    other_max: tuple[int, int] = DEFAULT_OTHER_MAX
+
+    def __post_init__(self) -> None:
+        if self.current_front_pixels < QWEN_FACTOR * QWEN_FACTOR:
+            raise ValueError(
+                f"the current front view's pixel budget must be at least {QWEN_FACTOR}x{QWEN_FACTOR}, "
+                f"got {self.current_front_pixels}"
+            )
+        if min(self.other_max) <= 0:
+            raise ValueError(f"sizes must be positive, got {self.other_max}")
 
     def resize_for(self, *, is_current_front: bool) -> Resize:
         if is_current_front:
-            return Resize("exact", *self.current_front)
+            return Resize.pixels(self.current_front_pixels)
         return Resize("fit", *self.other_max)
 
-    def to_json(self) -> dict[str, list[int]]:
-        return {"current_front": list(self.current_front), "other_max": list(self.other_max)}
+    def to_json(self) -> dict[str, object]:
+        """Part of the caption id: a new policy gives new ids, never a mix under one id.
+
+        (Stores written before the budget policy hold ``{"current_front": [532, 476], ...}``, the
+        exact-size policy that squashed the front view; those captions keep their ids.)
+        """
+        return {
+            "current_front": {
+                "resize": "smart_resize",
+                "max_pixels": self.current_front_pixels,
+                "factor": QWEN_FACTOR,
+                "upscale": False,
+            },
+            "other_max": list(self.other_max),
+        }
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -72,6 +143,22 @@ def parse_size(text: str) -> tuple[int, int]:
     if min(size) <= 0:
         raise ValueError(f"sizes must be positive, got {text!r}")
     return size
+
+
+def parse_pixels(text: str) -> int:
+    """Parse a pixel budget: ``262144`` or ``512x512`` (a product; the order does not matter)."""
+    raw = text.strip().lower()
+    try:
+        if "x" in raw:
+            a, b = raw.split("x")
+            pixels = int(a) * int(b)
+        else:
+            pixels = int(raw)
+    except ValueError:
+        raise ValueError(f"expected a pixel budget such as 512x512 or 262144, got {text!r}") from None
+    if pixels < QWEN_FACTOR * QWEN_FACTOR:
+        raise ValueError(f"a pixel budget must be at least {QWEN_FACTOR}x{QWEN_FACTOR}, got {text!r}")
+    return pixels
 
 
 def apply_resize(img: Image.Image, resize: Resize | None) -> Image.Image:

@@ -95,8 +95,11 @@ def test_dry_run_on_the_demo_data_of_both_readers(runner, reader, tiny_model_dir
     budget = json.loads(dry.stdout)
     images = 24 if reader == "wod-e2e" else 3
     assert budget["frames"] > 0 and len(budget["per_frame"]) == budget["frames"]
-    # the current front view (532 x 476: 19 x 17 patches) plus smaller ones, 2 delimiters each
-    assert all(f["image_tokens"] > 323 + 2 * images for f in budget["per_frame"])
+    # the current front view (WOD-E2E 476 x 532: 17 x 19 patches; CoVLA 644 x 392: 23 x 14) plus
+    # smaller ones, 2 delimiters each
+    front = "476x532" if reader == "wod-e2e" else "644x392"
+    assert all(f["images_wxh"][-1 if reader == "covla" else 16] == front for f in budget["per_frame"])
+    assert all(f["image_tokens"] > 322 + 2 * images for f in budget["per_frame"])
     first = runner.invoke(
         app, [*base, "--limit", "1", "--max-tokens", "16", "--max-attempts", "1", "--workers", "0"]
     )

@@ -113,7 +113,8 @@ def test_frames_carry_the_covla_prompt_camera_speed_and_caption(full):
     system = prepared.messages[0]["content"][0]["text"]
     assert "left-hand-side driving scenarios" in system and "front-view images" in system
     # decoded straight to the policy's sizes, the right frames
-    assert [img.size for img in prepared.images] == [(256, 160), (256, 160), (532, 476)]
+    # the current front view under the 512 x 512 pixel budget keeps CoVLA's aspect: 644 x 392 (W x H)
+    assert [img.size for img in prepared.images] == [(256, 160), (256, 160), (644, 392)]
     images = [p["image"] for p in prepared.messages[1]["content"] if p["type"] == "image"]
     for image, view in zip(images, frame.view_order(), strict=True):
         assert read_number(image) == clip.number(frame.key.frame_index + OFFSETS[view.t_s])
@@ -316,7 +317,7 @@ def test_run_end_to_end_with_the_scripted_engine(runner, full, tmp_path, scripte
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert (report["status"], report["captions"], report["bad_input"]) == ("completed", 6, 0)
-    assert report["image_tokens"] == 6 * (323 + 2 * 54 + 2 * 3)  # 532 x 476 + two 256 x 160, + delimiters
+    assert report["image_tokens"] == 6 * (322 + 2 * 54 + 2 * 3)  # 644 x 392 + two 256 x 160, + delimiters
     from poutine_label.store import CaptionStore
 
     row = next(CaptionStore.open(store).iter_captions())

@@ -19,7 +19,7 @@ from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
 from poutine_label.export.samples import ExportError, Sample, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario, unit_hash
 from poutine_label.export.sft import load_sft_prompts, trajectory_text
-from poutine_label.frames import FrameKey
+from poutine_label.frames import FrameKey, ReaderIssue
 from poutine_label.plugins import ReaderOptions, open_reader
 from poutine_label.prompts import format_xy
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
@@ -54,9 +54,32 @@ def test_sft_system_prompts_are_the_papers_text():
         assert _printed(ours) == expected != paper_listing(paper)
 
 
+def _native_pool(truth) -> dict[str, np.ndarray]:
+    """The SFT pool: every training record of the generated release (10 Hz), key -> future.
+
+    Read through the reader's training frames, checked against the generator's truth: one frame
+    per record, the three front cameras at t = 0, and the annotation frames' futures.
+    """
+    reader = open_reader("wod-e2e", truth.root, ReaderOptions(stride_s=0.1, purpose="training"))
+    frames = [f for f in reader.iter_frames("training") if not isinstance(f, ReaderIssue)]
+    names = [n for n, r in truth.records.items() if r.split == "training"]
+    assert len(frames) == len(names)
+    for f in frames:
+        assert [(v.camera, v.t_s) for v in f.views] == [
+            ("FRONT", 0.0),
+            ("FRONT_LEFT", 0.0),
+            ("FRONT_RIGHT", 0.0),
+        ]
+    truth_futures = {f.key: f.future for f in truth.frames if f.split == "training"}
+    pool = {str(f.key): f.future_xy for f in frames}
+    for key, future in truth_futures.items():
+        np.testing.assert_array_equal(pool[key], future)
+    return pool
+
+
 @pytest.fixture(scope="module")
 def sft_all(tmp_path_factory):
-    """Every training frame of the WOD store's dataset, every caption (the defaults)."""
+    """The default export of the WOD store: the native-rate pool, the paper's fraction and share."""
     out = tmp_path_factory.mktemp("sft-all")
     summary = export("sft", "--store", str(wod_store(tmp_path_factory)), "--out", str(out))
     return out, summary, read_jsonl(out / "sft.jsonl")
@@ -65,15 +88,25 @@ def sft_all(tmp_path_factory):
 def test_captioned_frames_are_four_turn_cot_and_the_others_trajectory_only(sft_all, tmp_path_factory):
     _, summary, rows = sft_all
     truth = wod_dataset(tmp_path_factory)
+    pool = _native_pool(truth)
     training = {f.key: f for f in truth.frames if f.split == "training"}
-    assert {r["frame_key"] for r in rows} == set(training)
+    assert {r["frame_key"] for r in rows} <= set(pool)
     store = CaptionStore.open(wod_store(tmp_path_factory))
     captions = {c["frame_key"]: c for c in store.iter_captions() if c["split"] == "training"}
     assert 0 < len(captions) < len(training)
-    assert summary["cot"] == len(captions) and summary["trajectory"] == len(training) - len(captions)
+    d = summary["datasets"]["wod-e2e"]
+    assert d["pool_frames"] == len(pool) and d["pool_stride_s"] == pytest.approx(0.1)
+    assert summary["settings"]["fraction"] == 0.2 and summary["settings"]["caption_share"] == 0.5
+    # the captions cannot fill half of 20 % of the 10 Hz frames here (every other 1 Hz frame is
+    # captioned): every caption is used once, as many trajectory-only samples, and it is said
+    assert summary["cot"] == d["captions_used"] == d["captions_available"] == len(captions)
+    assert summary["trajectory"] == summary["cot"] and d["captions_short"] > 0
+    assert any("could not fill their share" in w for w in summary["warnings"])
     assert summary["caption_source"].startswith(("current_captions", "captions"))
+    assert summary["lengths"]["longest_sample_tokens"] > summary["lengths"]["longest_prompt_tokens"] > 0
     for row in rows:
-        messages, future = row["messages"], training[row["frame_key"]].future
+        messages = row["messages"]
+        future = pool[row["frame_key"]]
         assert row["messages"][1]["content"].count("<image>") == len(row["images"]) == 3
         if row["frame_key"] in captions:
             caption = captions[row["frame_key"]]
@@ -95,6 +128,7 @@ def test_captioned_frames_are_four_turn_cot_and_the_others_trajectory_only(sft_a
             }
             assert messages[8]["content"] == trajectory_text(future, 2)
         else:
+            assert row["frame_key"] not in captions
             assert [m["role"] for m in messages] == ["system", "user", "assistant"]
             assert messages[0]["content"] == load_sft_prompts().trajectory_system
             assert messages[1]["content"].endswith(
@@ -133,7 +167,7 @@ def test_the_first_user_turn_labels_each_front_camera_then_gives_intent_and_past
 
 def test_selection_fraction_and_caption_share_are_seeded_and_per_scenario(tmp_path_factory):
     store, out = wod_store(tmp_path_factory), tmp_path_factory.mktemp("sft-sel")
-    args = ["--store", str(store), "--fraction", "0.5", "--caption-share", "0.5", "--seed", "3"]
+    args = ["--store", str(store), "--fraction", "0.5", "--caption-share", "0", "--seed", "3"]
     a = export("sft", *args, "--out", str(out / "a"))
     b = export("sft", *args, "--out", str(out / "b"))
     assert (out / "a" / "sft.jsonl").read_bytes() == (out / "b" / "sft.jsonl").read_bytes()
@@ -142,8 +176,18 @@ def test_selection_fraction_and_caption_share_are_seeded_and_per_scenario(tmp_pa
     for row in read_jsonl(out / "a" / "sft.jsonl"):
         scenario = row["frame_key"].rsplit("/", 1)[0]
         per_scenario[scenario] = per_scenario.get(scenario, 0) + 1
-    # 3, 4 and 3 frames: half of each, rounded up or down by the seeded draw, never more
-    assert len(per_scenario) == 3 and all(1 <= n <= 2 for n in per_scenario.values())
+    # 31, 41 and 31 frames at 10 Hz: half of each, rounded up or down by the seeded draw
+    assert len(per_scenario) == 3
+    assert sorted(per_scenario.values()) in (
+        [15, 15, 20],
+        [15, 15, 21],
+        [15, 16, 20],
+        [15, 16, 21],
+        [16, 16, 20],
+        [16, 16, 21],
+        [15, 20, 16],
+        [16, 20, 16],
+    )
 
 
 def _frames(scenario: str, n: int):
@@ -174,17 +218,36 @@ def test_selection_rule_exact_per_scenario_stable_and_seed_dependent():
     assert pick(0, first) == {k: v for k, v in chosen.items() if k.split("/")[2] in first}
     # fractional counts round per scenario with the right mean (0.1 x 15 = 1.5)
     counts = [
-        len(select_scenario(s, _frames(s, 15), set(), fraction=0.1, caption_share=0.5, seed=0))
+        len(select_scenario(s, _frames(s, 15), set(), fraction=0.1, caption_share=0, seed=0))
         for s in (f"t{i}" for i in range(400))
     ]
     assert set(counts) == {1, 2} and abs(np.mean(counts) - 1.5) < 0.1
-    # no captions available: every selected frame is trajectory-only
-    assert not any(
-        c.use_caption
-        for c in select_scenario("x", _frames("x", 10), set(), fraction=1, caption_share=1, seed=0)
-    )
+    # no captions where the share asks for them: the share is kept and the shortfall reported
+    none = select_scenario("x", _frames("x", 10), set(), fraction=1, caption_share=1, seed=0)
+    assert len(none) == 0 and none.captions_short == 10
     assert held_out_scenarios(list(scenarios), 3, 0) == held_out_scenarios(list(reversed(scenarios)), 3, 0)
     assert 0 <= unit_hash(0, "a", "b") < 1
+
+
+def test_selection_draws_trajectory_only_samples_between_the_captions():
+    # a 10 Hz scenario of 200 frames captioned at 1 Hz (every 10th frame): the paper's settings
+    frames = _frames("s", 200)
+    captioned = {str(f.key) for f in frames if f.key.frame_index % 10 == 0}
+    sel = select_scenario("s", frames, captioned, fraction=0.2, caption_share=0.5, seed=0)
+    cot = [c for c in sel if c.use_caption]
+    traj = [c for c in sel if not c.use_caption]
+    assert len(cot) == len(traj) == 20 and sel.captions_short == 0 and sel.trajectory_at_captioned == 0
+    assert {str(c.frame.key) for c in cot} == captioned
+    assert not {str(c.frame.key) for c in traj} & captioned
+    # 19 captions (a sequence whose first second has no history): all used, as many trajectory-only
+    fewer = captioned - {"ds/train/s/0"}
+    sel = select_scenario("s", frames, fewer, fraction=0.2, caption_share=0.5, seed=0)
+    assert sum(c.use_caption for c in sel) == 19 == sum(not c.use_caption for c in sel)
+    assert sel.captions_short == 1
+    # every frame captioned (a frames-jsonl dataset): trajectory-only samples come from captioned frames
+    everything = {str(f.key) for f in frames}
+    sel = select_scenario("s", frames, everything, fraction=1, caption_share=0.5, seed=0)
+    assert len(sel) == 200 and sel.trajectory_at_captioned == 100
 
 
 def test_no_history_removes_intent_and_past_but_keeps_the_papers_system_prompt(tmp_path_factory):
@@ -227,7 +290,9 @@ def test_one_caption_per_frame_the_newest(tmp_path_factory):
     for key in keys:
         mine = sorted((r for r in rows if r[0] == key), key=lambda r: (r[3], r[1]))
         assert index.get(key)["caption_id"] == mine[-1][1]
-    summary = export("sft", "--store", str(store.root), "--out", str(tmp_path_factory.mktemp("sft-2")))
+    summary = export(
+        "sft", "--store", str(store.root), "--out", str(tmp_path_factory.mktemp("sft-2")), "--fraction", "1"
+    )
     assert summary["cot"] == len(keys) and summary["captions_superseded"] == len(keys)
 
 
@@ -342,7 +407,14 @@ def test_drop_flagged_leaves_the_audit_flagged_captions_out(tmp_path_factory):
     kept = CaptionIndex.load(store, drop_flagged=True)
     assert not {c["caption_id"] for c in kept.by_key.values()} & flagged
     summary = export(
-        "sft", "--store", str(store.root), "--out", str(tmp_path_factory.mktemp("sft-f")), "--drop-flagged"
+        "sft",
+        "--store",
+        str(store.root),
+        "--out",
+        str(tmp_path_factory.mktemp("sft-f")),
+        "--drop-flagged",
+        "--fraction",
+        "1",
     )
     assert summary["cot"] == len([k for k in kept.by_key if "/training/" in k])
     assert "flagged captions dropped" in summary["caption_source"]

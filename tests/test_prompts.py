@@ -69,17 +69,18 @@ def test_user_turn_interleaves_labelled_images_and_fixed_decimal_trajectories():
     assert "Current high-level intent: go left" in text
     assert "[-15.00, 0.00], [-14.00, 0.00]" in text
     assert "[20.00, -0.12]" in text
-    # the current front view is 532 x 476, every other image at most 256 x 256, aspect kept
+    # the paper's "532 x 476 px" is H x W: the 972 x 1079 (W x H) current front view under a
+    # 512 x 512 pixel budget is 476 x 532 (W x H), aspect kept; every other image within 256 x 256
     sizes = {(img.camera, img.t_s): img.size for img in prepared.images}
-    assert sizes[("FRONT", 0.0)] == (532, 476)
+    assert sizes[("FRONT", 0.0)] == (476, 532)
     assert sizes[("FRONT", -1.0)] == (231, 256)
     images = [p["image"] for p in parts if p["type"] == "image"]
-    assert images[7].size == (532, 476)
+    assert images[7].size == (476, 532)
 
 
 def test_image_policy_is_configurable():
-    prepared = render_annotation_prompt(_frame(), ImagePolicy((448, 448), (128, 128)), decode_images=False)
-    assert {img.size for img in prepared.images} == {(448, 448), (115, 128)}
+    prepared = render_annotation_prompt(_frame(), ImagePolicy(448 * 448, (128, 128)), decode_images=False)
+    assert {img.size for img in prepared.images} == {(420, 448), (115, 128)}
     assert all(p.get("image") is None for p in prepared.messages[1]["content"] if p["type"] == "image")
 
 

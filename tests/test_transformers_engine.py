@@ -188,7 +188,7 @@ def test_render_annotation_prompt_end_to_end(engine) -> None:
         speed_mps=2.0,
         front_camera="front",
     )
-    prepared = render_annotation_prompt(frame, ImagePolicy(current_front=(112, 84), other_max=(56, 56)))
+    prepared = render_annotation_prompt(frame, ImagePolicy(current_front_pixels=112 * 84, other_max=(56, 56)))
     request = GenerationRequest("frame", prepared.messages, SamplingParams(max_tokens=MAX_TOKENS), SCHEMA)
     answers = answer_requests(engine, [request], RetryPolicy(max_attempts=2))
     assert answers[0].ok, (answers[0].reason, answers[0].detail)

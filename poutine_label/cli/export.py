@@ -8,9 +8,12 @@ from typing import Annotated
 
 import typer
 
+from poutine_label.budget import load_tokenizer
 from poutine_label.cli.options import parse_kv, size_option
-from poutine_label.cli.output import emit_json
+from poutine_label.cli.output import emit_json, stderr
 from poutine_label.export import Conditioning, export_grpo, export_sft, resolve_dataset
+from poutine_label.export.exporter import DEFAULT_CAPTION_SHARE, sft_summary_line
+from poutine_label.export.lengths import LengthMeter
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
@@ -45,6 +48,19 @@ NoIntent = Annotated[
     bool, typer.Option("--no-intent", help="drop only the intent (the paper drops it at inference)")
 ]
 MaxSize = Annotated[str, typer.Option("--max-size", help="largest image, WIDTHxHEIGHT (aspect kept)")]
+Tokenizer = Annotated[
+    str | None,
+    typer.Option(
+        "--tokenizer",
+        help="count text tokens with this local tokenizer or model folder (default: a UTF-8 byte upper bound)",
+    ),
+]
+
+
+def _meter(tokenizer: str | None) -> LengthMeter:
+    if tokenizer is None:
+        return LengthMeter(lambda _: (0, 0))
+    return LengthMeter(lambda _: (0, 0), load_tokenizer(tokenizer), tokenizer)
 
 
 @app.command("sft")
@@ -60,15 +76,17 @@ def sft(
     name: Annotated[str, typer.Option("--name", help="file name stem and dataset name")] = "sft",
     split: Split = None,
     fraction: Annotated[
-        float,
+        float | None,
         typer.Option(
-            "--fraction", help="share of each scenario's frames to use (paper: 0.2 WOD-E2E, 0.1 CoVLA)"
+            "--fraction",
+            help="share of each scenario's native-rate frames to select "
+            "(default: the dataset's, the paper's 0.2 for wod-e2e and 0.1 for covla; 1 for frames-jsonl)",
         ),
-    ] = 1.0,
+    ] = None,
     caption_share: Annotated[
         float,
         typer.Option("--caption-share", help="share of the selected frames given their caption (paper: 0.5)"),
-    ] = 1.0,
+    ] = DEFAULT_CAPTION_SHARE,
     seed: Seed = 0,
     no_history: NoHistory = False,
     no_intent: NoIntent = False,
@@ -77,11 +95,14 @@ def sft(
     ] = False,
     reader_opt: ReaderOpt = None,
     max_size: MaxSize = "512x512",
+    tokenizer: Tokenizer = None,
 ) -> None:
     """SFT samples: four-turn chain of thought for captioned frames, trajectory-only for the others.
 
-    Walks the dataset (default: the training split), selects --fraction of each scenario's frames
-    with a seed, and gives --caption-share of them their caption. Prints a JSON summary.
+    Walks every frame of the training scenarios at the dataset's native rate (WOD-E2E 10 Hz, CoVLA
+    20 Hz), selects --fraction of each scenario's frames with a seed, and gives --caption-share of
+    them their caption (the others: frames without one). Prints a JSON summary on stdout and one
+    line per dataset on stderr, with the longest sample's token count for the trainer's limits.
     """
     caption_store = CaptionStore.open(store) if store is not None else None
     spec = resolve_dataset(caption_store, dataset, root, parse_kv(reader_opt, "--reader-opt") or None)
@@ -98,8 +119,10 @@ def sft(
         conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
         max_size=size_option(max_size, "--max-size"),
         drop_flagged=drop_flagged,
+        lengths=_meter(tokenizer),
     )
     emit_json(summary)
+    stderr().print(sft_summary_line(summary), markup=False, highlight=False)
 
 
 @app.command("grpo")
@@ -121,6 +144,7 @@ def grpo(
     no_intent: NoIntent = False,
     reader_opt: ReaderOpt = None,
     max_size: MaxSize = "512x512",
+    tokenizer: Tokenizer = None,
 ) -> None:
     """GRPO prompts of the frames with rated trajectories, with the RFS reward inputs.
 
@@ -139,5 +163,13 @@ def grpo(
         seed=seed,
         conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
         max_size=size_option(max_size, "--max-size"),
+        lengths=_meter(tokenizer),
     )
     emit_json(summary)
+    lengths = summary["lengths"]
+    stderr().print(
+        f"{sum(summary['samples'].values())} GRPO prompts; longest prompt {lengths['longest_prompt_tokens']} "
+        f"tokens ({lengths['text_tokens']}): set the trainer's prompt length limit above it",
+        markup=False,
+        highlight=False,
+    )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from poutine_label.errors import ConfigError
-from poutine_label.images import parse_size
+from poutine_label.images import ImagePolicy, parse_pixels, parse_size
 
 
 def parse_kv(items: list[str] | None, option: str) -> dict[str, str]:
@@ -22,4 +22,26 @@ def size_option(text: str, option: str) -> tuple[int, int]:
     try:
         return parse_size(text)
     except ValueError as exc:
-        raise ConfigError(f"{option}: {exc}", hint=f"for example {option} 532x476") from exc
+        raise ConfigError(f"{option}: {exc}", hint=f"for example {option} 256x256") from exc
+
+
+def pixels_option(text: str, option: str) -> int:
+    try:
+        return parse_pixels(text)
+    except ValueError as exc:
+        raise ConfigError(f"{option}: {exc}", hint=f"for example {option} 512x512") from exc
+
+
+CURRENT_FRONT_PIXELS_HELP = (
+    "pixel budget of the current front view: 512x512 or 262144 (Qwen2.5-VL's smart_resize: aspect "
+    "kept, sides multiples of 28, never upscaled)"
+)
+OTHER_MAX_SIZE_HELP = "WxH box every other view is shrunk to fit in (aspect kept)"
+
+
+def image_policy_options(current_front_pixels: str, other_max_size: str) -> ImagePolicy:
+    """The labeller's :class:`ImagePolicy` from ``--current-front-pixels`` and ``--other-max-size``."""
+    return ImagePolicy(
+        pixels_option(current_front_pixels, "--current-front-pixels"),
+        size_option(other_max_size, "--other-max-size"),
+    )

@@ -8,11 +8,15 @@ from typing import Annotated
 import typer
 
 from poutine_label.budget import load_tokenizer, prompt_tokens
-from poutine_label.cli.options import parse_kv, size_option
+from poutine_label.cli.options import (
+    CURRENT_FRONT_PIXELS_HELP,
+    OTHER_MAX_SIZE_HELP,
+    image_policy_options,
+    parse_kv,
+)
 from poutine_label.cli.output import OutputFormat, emit_json, stdout
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame, FrameKey
-from poutine_label.images import ImagePolicy
 from poutine_label.plugins import ReaderOptions, open_reader
 from poutine_label.prompts import render_annotation_prompt
 
@@ -28,8 +32,10 @@ def prompt_command(
     reader_opt: Annotated[
         list[str] | None, typer.Option("--reader-opt", help="reader option KEY=VALUE")
     ] = None,
-    current_front_size: Annotated[str, typer.Option("--current-front-size")] = "532x476",
-    other_max_size: Annotated[str, typer.Option("--other-max-size")] = "256x256",
+    current_front_pixels: Annotated[
+        str, typer.Option("--current-front-pixels", help=CURRENT_FRONT_PIXELS_HELP)
+    ] = "512x512",
+    other_max_size: Annotated[str, typer.Option("--other-max-size", help=OTHER_MAX_SIZE_HELP)] = "256x256",
     fmt: Annotated[OutputFormat, typer.Option("--format", help="table (text) or json")] = OutputFormat.table,
 ) -> None:
     """Print the system prompt and user turn of one frame, each image's token count and the total."""
@@ -44,10 +50,7 @@ def prompt_command(
         raise ConfigError(
             f"no frame {key or ''} in {root}".strip(), hint="list keys with `poutine-label datasets dump`"
         )
-    policy = ImagePolicy(
-        size_option(current_front_size, "--current-front-size"),
-        size_option(other_max_size, "--other-max-size"),
-    )
+    policy = image_policy_options(current_front_pixels, other_max_size)
     prepared = render_annotation_prompt(frame, policy, decode_images=False)
     counts = prompt_tokens(prepared, load_tokenizer(model) if model else None)
     system = prepared.messages[0]["content"][0]["text"]
@@ -71,7 +74,8 @@ def prompt_command(
     out.rule("tokens")
     for img in counts["images"]:
         out.print(
-            f"t={img['t_s']:+.1f} s {img['camera']}: {img['width']}x{img['height']} px -> {img['tokens']} tokens",
+            f"t={img['t_s']:+.1f} s {img['camera']}: {img['native_width']}x{img['native_height']} -> "
+            f"{img['width']}x{img['height']} px (W x H) -> {img['tokens']} tokens",
             markup=False,
             highlight=False,
         )

@@ -8,15 +8,20 @@ from typing import Annotated
 import typer
 
 from poutine_label.answers import RetryPolicy
-from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, token_budget
+from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, sizes_summary, token_budget
 from poutine_label.cli.errors import EXIT_INTERRUPTED
-from poutine_label.cli.options import parse_kv, size_option
+from poutine_label.cli.options import (
+    CURRENT_FRONT_PIXELS_HELP,
+    OTHER_MAX_SIZE_HELP,
+    image_policy_options,
+    parse_kv,
+)
 from poutine_label.cli.output import OutputFormat, emit_json, stderr, stdout, table
 from poutine_label.cli.progress import RunProgress
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame
-from poutine_label.images import ImagePolicy
 from poutine_label.pipeline import RunConfig, RunInterrupted, resolve_shard, run
+from poutine_label.pipeline.feeder import annotation_frames
 from poutine_label.plugins import ReaderOptions, SamplingParams, open_reader
 from poutine_label.schemas import answer_token_budget
 
@@ -24,11 +29,13 @@ from poutine_label.schemas import answer_token_budget
 def _count(dataset, root, reader_options, split, limit, shards) -> int | None:
     """Frames to expect (for the ETA), when the reader can count them cheaply."""
     try:
-        total = open_reader(dataset, root, reader_options).count_frames(split)
+        reader = open_reader(dataset, root, reader_options)
+        counts = [reader.count_frames(s) for s in ([split] if split else reader.default_annotation_splits())]
     except Exception:  # the count is a nicety; the run reports real errors itself
         return None
-    if total is None:
+    if any(c is None for c in counts):
         return None
+    total = sum(c for c in counts if c is not None)
     total = -(-total // shards)
     return min(total, limit) if limit is not None else total
 
@@ -46,7 +53,12 @@ def run_command(
     model_revision: Annotated[
         str | None, typer.Option("--model-revision", help="hub revision to pin")
     ] = None,
-    split: Annotated[str | None, typer.Option("--split", help="only this split")] = None,
+    split: Annotated[
+        str | None,
+        typer.Option(
+            "--split", help="only this split (default: the reader's annotation splits; wod-e2e: training)"
+        ),
+    ] = None,
     limit: Annotated[int | None, typer.Option("--limit", min=0, help="at most N frames")] = None,
     strict: Annotated[
         bool, typer.Option("--strict", help="stop at the first bad input instead of skipping it")
@@ -71,12 +83,10 @@ def run_command(
         int, typer.Option("--max-attempts", min=1, help="tries per frame before a failure")
     ] = 3,
     chunk_size: Annotated[int, typer.Option("--chunk-size", min=1, help="frames per engine call")] = 8,
-    current_front_size: Annotated[
-        str, typer.Option("--current-front-size", help="WxH of the current front view")
-    ] = "532x476",
-    other_max_size: Annotated[
-        str, typer.Option("--other-max-size", help="WxH bound of every other view")
-    ] = "256x256",
+    current_front_pixels: Annotated[
+        str, typer.Option("--current-front-pixels", help=CURRENT_FRONT_PIXELS_HELP)
+    ] = "512x512",
+    other_max_size: Annotated[str, typer.Option("--other-max-size", help=OTHER_MAX_SIZE_HELP)] = "256x256",
     redo: Annotated[
         list[str] | None,
         typer.Option("--redo", help="re-ask stored answers: failed, flagged (audit flags; repeatable)"),
@@ -120,10 +130,7 @@ def run_command(
 
     Re-running the same command skips what is already stored and resumes the rest.
     """
-    image_policy = ImagePolicy(
-        size_option(current_front_size, "--current-front-size"),
-        size_option(other_max_size, "--other-max-size"),
-    )
+    image_policy = image_policy_options(current_front_pixels, other_max_size)
     reader_options = ReaderOptions(stride_s=stride_s, extra=parse_kv(reader_opt, "--reader-opt"))
     if dry_run:
         _dry_run(
@@ -213,7 +220,7 @@ def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, e
 
     def frames():
         count = 0
-        for item in reader.iter_frames(split):
+        for item in annotation_frames(reader, split):
             if isinstance(item, Frame):
                 if limit is not None and count >= limit:
                     return
@@ -231,9 +238,12 @@ def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, e
         return
     out = stdout()
     rows = [
-        [f["key"], f["image_tokens"], f["text_tokens"], f["prompt_tokens"]] for f in report.per_frame[:50]
+        [f["key"], sizes_summary(f["images_wxh"]), f["image_tokens"], f["text_tokens"], f["prompt_tokens"]]
+        for f in report.per_frame[:50]
     ]
-    out.print(table("prompt tokens per frame", ["frame", "image", "text", "prompt"], rows))
+    out.print(
+        table("prompt tokens per frame", ["frame", "images (W x H px)", "image", "text", "prompt"], rows)
+    )
     if len(report.per_frame) > 50:
         out.print(f"... {len(report.per_frame) - 50} more frames (--format json lists all)", markup=False)
     out.print(table("token budget", ["", "value"], [[k, v] for k, v in totals.items() if v is not None]))

@@ -68,6 +68,13 @@ class CaptionIndex:
             rule += "; flagged captions dropped"
         return cls(by_key, f"{view}: {rule}", int(total) - len(by_key))
 
+    def count_outside(self, datasets: set[str], splits: list[str], matched: set[str]) -> int:
+        """Captions of these datasets and splits whose frame key is not in ``matched`` (the pool)."""
+        prefixes = tuple(f"{d}/{s}/" for d in datasets for s in splits)
+        if not prefixes:
+            return 0
+        return sum(1 for k in self.by_key if k.startswith(prefixes) and k not in matched)
+
     def __contains__(self, key: object) -> bool:
         return key in self.by_key
 

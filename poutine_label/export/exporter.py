@@ -19,12 +19,14 @@ from poutine_label.errors import ConfigError
 from poutine_label.export.captions import CaptionIndex, matches_future
 from poutine_label.export.formats import FormatWriter, writer_class
 from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
+from poutine_label.export.lengths import LengthMeter
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
 from poutine_label.store import CaptionStore
 
 MANIFEST = "export.json"
+DEFAULT_CAPTION_SHARE = 0.5  # the paper: "captions accompanied half of the selected frames"
 
 SWIFT_PLUGIN = '''"""ms-swift reward plugin: swift rlhf --external_plugins THIS_FILE --reward_funcs rfs traj_format"""
 from swift.rewards import orms
@@ -94,21 +96,27 @@ def export_sft(
     format: str = "swift",
     name: str = "sft",
     splits: list[str] | None = None,
-    fraction: float = 1.0,
-    caption_share: float = 1.0,
+    fraction: float | None = None,
+    caption_share: float = DEFAULT_CAPTION_SHARE,
     seed: int = 0,
     conditioning: Conditioning = Conditioning(),
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
     drop_flagged: bool = False,
+    lengths: LengthMeter | None = None,
 ) -> dict[str, Any]:
     """SFT samples: chain of thought where a selected frame uses its caption, trajectory-only otherwise.
 
-    ``fraction`` of each scenario's frames with a future are selected and ``caption_share`` of those
-    carry their caption (:mod:`~poutine_label.export.selection`); the defaults (1, 1) export every
-    frame and every caption. The paper's mix is ``fraction`` 0.2 (WOD-E2E) or 0.1 (CoVLA) with
-    ``caption_share`` 0.5. Only the reader's training split is walked unless ``splits`` says otherwise.
-    ``drop_flagged`` leaves out captions the audit flagged (:mod:`~poutine_label.export.captions`).
+    The pool is every frame of the training scenarios at the dataset's native rate that has the
+    SFT inputs (:meth:`DatasetSpec.open_training_pool`). ``fraction`` of each scenario's pool is
+    selected (default: the reader's ``sft_fraction``, the paper's 0.2 for WOD-E2E and 0.1 for
+    CoVLA) and ``caption_share`` of those carry their caption (the paper: 0.5), the others are
+    trajectory-only samples of frames without one (:mod:`~poutine_label.export.selection`). With
+    no store every sample is trajectory-only. Only the reader's training split is walked unless
+    ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged.
     """
+    reader, pool_stride = spec.open_training_pool(max_size)
+    if fraction is None:
+        fraction = float(type(reader).sft_fraction)
     _check_unit("fraction", fraction, open_low=True)
     _check_unit("caption share", caption_share, open_low=False)
     out_dir = Path(out_dir)
@@ -116,12 +124,16 @@ def export_sft(
     captions = (
         CaptionIndex.load(store, drop_flagged=drop_flagged) if store is not None else CaptionIndex.empty()
     )
-    reader = spec.open(max_size)
+    share = caption_share if store is not None else 0.0
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
+    lengths = lengths or LengthMeter(builder.images.size)
+    lengths.image_size = builder.images.size
     writer = writer_cls(out_dir, name, "sft")
     stats = WalkStats()
     counts: Counter[str] = Counter()
+    pool_keys_captioned: set[str] = set()
+    datasets: set[str] = set()
     try:
         for scenario, frames in scenario_groups(reader, chosen_splits, stats):
             counts["scenarios"] += 1
@@ -129,24 +141,31 @@ def export_sft(
             counts["no_future"] += len(frames) - len(eligible)
             usable: dict[str, Any] = {}
             for f in eligible:
+                datasets.add(f.key.dataset)
                 caption = captions.get(str(f.key))
                 if caption is None:
                     continue
+                pool_keys_captioned.add(str(f.key))
                 if matches_future(caption, f.future_xy):
                     usable[str(f.key)] = caption
                 else:
                     counts["captions_stale"] += 1
             counts["eligible"] += len(eligible)
             counts["captioned"] += len(usable)
-            for choice in select_scenario(
-                scenario, eligible, usable, fraction=fraction, caption_share=caption_share, seed=seed
-            ):
+            selection = select_scenario(
+                scenario, eligible, usable, fraction=fraction, caption_share=share, seed=seed
+            )
+            counts["captions_short"] += selection.captions_short
+            counts["scenarios_short"] += 1 if selection.captions_short else 0
+            counts["trajectory_at_captioned"] += selection.trajectory_at_captioned
+            for choice in selection:
                 key = str(choice.frame.key)
                 if choice.use_caption:
                     sample = builder.cot(choice.frame, usable[key])
                 else:
                     sample = builder.trajectory(choice.frame)
                 validate_sample(sample)
+                lengths.add(sample)
                 writer.add(sample)
                 counts[sample.kind] += 1
     except BaseException:
@@ -154,6 +173,22 @@ def export_sft(
         raise
     path = writer.close()
     selected = counts["cot"] + counts["trajectory"]
+    outside = captions.count_outside(datasets, chosen_splits, pool_keys_captioned)
+    per_dataset = {
+        "pool_frames": counts["eligible"],
+        "pool_stride_s": pool_stride,
+        "selected": selected,
+        "fraction": fraction,
+        "fraction_reached": round(selected / counts["eligible"], 6) if counts["eligible"] else 0.0,
+        "cot": counts["cot"],
+        "captions_used": counts["cot"],
+        "captions_available": counts["captioned"],
+        "captions_short": counts["captions_short"],
+        "scenarios_short": counts["scenarios_short"],
+        "captions_outside_pool": outside,
+        "trajectory": counts["trajectory"],
+        "trajectory_at_captioned": counts["trajectory_at_captioned"],
+    }
     summary = {
         "task": "sft",
         "format": format,
@@ -166,6 +201,7 @@ def export_sft(
         "cot": counts["cot"],
         "trajectory": counts["trajectory"],
         "caption_share": round(counts["cot"] / selected, 6) if selected else 0.0,
+        "datasets": {spec.dataset: per_dataset},
         "scenarios": counts["scenarios"],
         "frames": stats.frames,
         "frames_with_future": counts["eligible"],
@@ -176,9 +212,11 @@ def export_sft(
         "captions_superseded": captions.duplicates,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
+        "lengths": lengths.to_json(),
+        "warnings": _sft_warnings(per_dataset, share, store is not None),
         "settings": {
             "fraction": fraction,
-            "caption_share": caption_share,
+            "caption_share": caption_share if store is not None else 0.0,
             "seed": seed,
             "drop_flagged": drop_flagged,
             "intent": conditioning.intent,
@@ -188,6 +226,46 @@ def export_sft(
     }
     _record_manifest(out_dir, f"{name}.{format}", summary)
     return summary
+
+
+def _sft_warnings(d: dict[str, Any], share: float, has_store: bool) -> list[str]:
+    """What a user must know about the mix: captions that could not fill their share, or were unused."""
+    out = []
+    if not has_store:
+        out.append("no --store: every sample is trajectory-only")
+    if d["captions_short"]:
+        out.append(
+            f"captions could not fill their share ({share:g} of the selected frames) in "
+            f"{d['scenarios_short']} scenarios: {d['captions_short']} chain-of-thought samples short, "
+            "the trajectory-only count follows the share (captions missing, or captioned at another stride)"
+        )
+    if d["captions_outside_pool"]:
+        out.append(
+            f"{d['captions_outside_pool']} captions of these splits name no frame of the pool "
+            "(another stride or reader options than the export's reader)"
+        )
+    unused = d["captions_available"] - d["captions_used"]
+    if has_store and unused and share > 0:
+        out.append(
+            f"{unused} of {d['captions_available']} captions are not used (the fraction selects fewer "
+            "frames than twice the captions; raise --fraction to use them)"
+        )
+    return out
+
+
+def sft_summary_line(summary: dict[str, Any]) -> str:
+    """One human line per dataset for stderr."""
+    lines = []
+    for name, d in summary["datasets"].items():
+        lines.append(
+            f"{name}: {d['pool_frames']} frames in the pool (every {d['pool_stride_s']:g} s), "
+            f"{d['selected']} selected ({d['fraction_reached']:.1%}), "
+            f"{d['cot']} chain of thought ({d['captions_used']} / {d['captions_available']} captions used), "
+            f"{d['trajectory']} trajectory-only; longest sample "
+            f"{summary['lengths']['longest_sample_tokens']} tokens, longest prompt "
+            f"{summary['lengths']['longest_prompt_tokens']} ({summary['lengths']['text_tokens']})"
+        )
+    return "\n".join(lines + [f"warning: {w}" for w in summary.get("warnings", [])])
 
 
 def export_grpo(
@@ -201,6 +279,7 @@ def export_grpo(
     seed: int = 0,
     conditioning: Conditioning = Conditioning(),
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
+    lengths: LengthMeter | None = None,
 ) -> dict[str, Any]:
     """GRPO prompts of every frame with valid rated trajectories, with the RFS reward inputs.
 
@@ -214,6 +293,8 @@ def export_grpo(
     reader = spec.open(max_size)
     chosen_splits = choose_splits(reader, splits, None)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
+    lengths = lengths or LengthMeter(builder.images.size)
+    lengths.image_size = builder.images.size
     stats = WalkStats()
     by_scenario: dict[str, list[Sample]] = {}
     for scenario, frames in scenario_groups(reader, chosen_splits, stats):
@@ -223,6 +304,7 @@ def export_grpo(
                 continue
             sample = builder.grpo(frame, ref)
             validate_sample(sample)
+            lengths.add(sample)
             by_scenario.setdefault(scenario, []).append(sample)
     if not by_scenario:
         raise ConfigError(
@@ -260,6 +342,7 @@ def export_grpo(
         "frames": stats.frames,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
+        "lengths": lengths.to_json(),
         "settings": {
             "held_out": held_out,
             "seed": seed,

@@ -34,7 +34,7 @@ class FitPolicy(ImagePolicy):
 
 
 def fit_policy(max_size: tuple[int, int] = EXPORT_MAX_SIZE) -> FitPolicy:
-    return FitPolicy(max_size, max_size)
+    return FitPolicy(other_max=max_size)
 
 
 @dataclass
@@ -45,7 +45,12 @@ class ImageWriter:
     max_size: tuple[int, int] = EXPORT_MAX_SIZE
     cache_size: int = 4096
     paths: set[str] = field(default_factory=set)  # every relative path this writer handed out
+    sizes: dict[str, tuple[int, int]] = field(default_factory=dict)  # path -> (width, height)
     _recent: OrderedDict[str, str] = field(default_factory=OrderedDict, repr=False)
+
+    def size(self, rel: str) -> tuple[int, int]:
+        """(width, height) of an image this writer handed out."""
+        return self.sizes[rel]
 
     def add(self, view: View) -> str:
         """Shrink, encode and store one view; returns ``images/<aa>/<hash>.jpg``."""
@@ -66,6 +71,7 @@ class ImageWriter:
             tmp.write_bytes(data)
             tmp.replace(path)
         self.paths.add(rel)
+        self.sizes[rel] = img.size
         self._recent[ref] = rel
         if len(self._recent) > self.cache_size:
             self._recent.popitem(last=False)

@@ -1,14 +1,21 @@
 """Seeded, stratified frame selection: a fraction of each scenario, captions on a share of those.
 
-The paper trained on about 10 % of CoVLA and 20 % of WOD-E2E frames "uniformly subsampled across
-scenarios", with captions on half of the selected frames. Selection here is made per scenario:
+The paper captioned WOD-E2E and CoVLA at 1 Hz, then trained on about 20 % of WOD-E2E and 10 % of
+CoVLA frames "uniformly subsampled across scenarios", "so that captions accompanied half of the
+selected frames". That arithmetic holds at the datasets' native rates (WOD-E2E 10 Hz: 20 % of the
+frames is twice the 1 Hz captions), so the pool here is every frame of a scenario with the SFT
+inputs, and per scenario of ``n`` pool frames:
 
-* ``k = round_s(fraction * n)`` of the scenario's ``n`` eligible frames are selected, where
-  ``round_s`` rounds up with probability equal to the fractional part (so a 20 % draw from 3 frames
-  gives 1 frame 60 % of the time and the expected count is exact);
-* ``c = min(round_s(caption_share * k), captioned)`` of them become chain-of-thought samples,
-  drawn from the scenario's captioned frames; the other ``k - c`` are trajectory-only samples,
-  drawn from the remaining frames (a captioned frame may be among them: its caption is unused).
+* ``k = round_s(fraction * n)`` frames are wanted, where ``round_s`` rounds up with probability
+  equal to the fractional part (a 20 % draw from 3 frames gives 1 frame 60 % of the time, so the
+  expected count is exact);
+* ``c = round_s(caption_share * k)`` of them are chain-of-thought samples, drawn from the
+  scenario's captioned frames, and the other ``k - c`` are trajectory-only samples, drawn from the
+  frames without a caption (a captioned frame only when those run out, as in a dataset whose every
+  frame is captioned);
+* when the scenario has fewer captions than ``c``, every caption is used and the trajectory-only
+  count follows the share (``c_used * (1 - share) / share``): the mix stays the paper's and the
+  shortfall is reported (``captions_short``), never hidden by a smaller share.
 
 Every random number is a hash of (seed, purpose, frame or scenario key), not a draw from a shared
 generator, so a frame's fate depends only on its own scenario: adding scenarios, or captions to
@@ -19,7 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 
 from poutine_label.frames import Frame
@@ -45,6 +52,21 @@ class Choice:
     use_caption: bool
 
 
+@dataclass(frozen=True)
+class ScenarioSelection:
+    """One scenario's choices (in frame order) and what the share could not get."""
+
+    choices: list[Choice]
+    captions_short: int = 0  # chain-of-thought samples the share asked for but no caption could fill
+    trajectory_at_captioned: int = 0  # trajectory-only samples taken from captioned frames
+
+    def __iter__(self) -> Iterator[Choice]:
+        return iter(self.choices)
+
+    def __len__(self) -> int:
+        return len(self.choices)
+
+
 def select_scenario(
     scenario: str,
     frames: Sequence[Frame],
@@ -53,19 +75,29 @@ def select_scenario(
     fraction: float,
     caption_share: float,
     seed: int,
-) -> list[Choice]:
-    """The selection of one scenario's eligible frames (see the module docstring), in frame order."""
+) -> ScenarioSelection:
+    """The selection of one scenario's pool frames (see the module docstring)."""
     if not frames:
-        return []
+        return ScenarioSelection([])
     k = min(len(frames), stochastic_round(fraction * len(frames), unit_hash(seed, "count", scenario)))
     with_caption = [f for f in frames if str(f.key) in captioned]
-    c = min(len(with_caption), stochastic_round(caption_share * k, unit_hash(seed, "cot-count", scenario)))
+    wanted = stochastic_round(caption_share * k, unit_hash(seed, "cot-count", scenario))
+    c = min(len(with_caption), wanted)
     cot = sorted(with_caption, key=lambda f: unit_hash(seed, "cot", str(f.key)))[:c]
+    if c == wanted:
+        t = k - c
+    else:  # too few captions: keep the share, report the shortfall
+        t = stochastic_round(c * (1 - caption_share) / caption_share, unit_hash(seed, "traj-count", scenario))
     cot_keys = {str(f.key) for f in cot}
     rest = [f for f in frames if str(f.key) not in cot_keys]
-    trajectory = sorted(rest, key=lambda f: unit_hash(seed, "select", str(f.key)))[: k - c]
+    rest.sort(key=lambda f: (str(f.key) in captioned, unit_hash(seed, "select", str(f.key))))
+    trajectory = rest[:t]
     chosen = {str(f.key): True for f in cot} | {str(f.key): False for f in trajectory}
-    return [Choice(f, chosen[str(f.key)]) for f in frames if str(f.key) in chosen]
+    return ScenarioSelection(
+        [Choice(f, chosen[str(f.key)]) for f in frames if str(f.key) in chosen],
+        captions_short=wanted - c,
+        trajectory_at_captioned=sum(1 for f in trajectory if str(f.key) in captioned),
+    )
 
 
 def held_out_scenarios(scenarios: Collection[str], count: int, seed: int) -> set[str]:

@@ -17,7 +17,7 @@ from typing import Any
 from poutine_label.errors import ConfigError
 from poutine_label.export.images import fit_policy
 from poutine_label.frames import Frame, ReaderIssue
-from poutine_label.plugins import Reader, ReaderOptions, open_reader
+from poutine_label.plugins import FramePurpose, Reader, ReaderOptions, get_reader, open_reader
 from poutine_label.store import CaptionStore
 
 TRAIN_SPLITS = ("train", "training")
@@ -32,11 +32,29 @@ class DatasetSpec:
     stride_s: float = 1.0
     extra: dict[str, str] = field(default_factory=dict)
 
-    def open(self, max_size: tuple[int, int]) -> Reader:
+    def reader_class(self) -> type[Reader]:
+        return get_reader(self.dataset)
+
+    def open(
+        self,
+        max_size: tuple[int, int],
+        *,
+        purpose: FramePurpose = "annotation",
+        stride_s: float | None = None,
+    ) -> Reader:
         options = ReaderOptions(
-            stride_s=self.stride_s, image_policy=fit_policy(max_size), extra=dict(self.extra)
+            stride_s=self.stride_s if stride_s is None else stride_s,
+            image_policy=fit_policy(max_size),
+            extra=dict(self.extra),
+            purpose=purpose,
         )
         return open_reader(self.dataset, self.root, options)
+
+    def open_training_pool(self, max_size: tuple[int, int]) -> tuple[Reader, float]:
+        """The SFT pool: every frame with the training inputs at the dataset's native rate
+        (``native_stride_s``; a reader without one: the run's stride). Returns the reader and stride."""
+        stride = self.reader_class().native_stride_s or self.stride_s
+        return self.open(max_size, purpose="training", stride_s=stride), stride
 
 
 def _runs(store: CaptionStore) -> list[dict[str, Any]]:

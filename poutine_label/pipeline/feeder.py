@@ -16,16 +16,16 @@ import multiprocessing as mp
 import queue as queue_mod
 import signal
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from poutine_label.frames import Frame, FrameKey, ReaderIssue
+from poutine_label.frames import Frame, FrameKey, FrameOrIssue, ReaderIssue
 from poutine_label.identity import caption_id
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import prepare_job
 from poutine_label.pipeline.sharding import Shard, stable_bucket
-from poutine_label.plugins import ReaderOptions, SamplingParams, open_reader
+from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
 from poutine_label.prompts import load_prompt
 from poutine_label.store.rows import frame_row
 
@@ -63,6 +63,18 @@ def _frame_row(frame: Frame, status: str, reason: str | None) -> dict[str, Any]:
     return frame_row(frame, status, reason, run_id="")  # the run fills in its id
 
 
+def annotation_frames(
+    reader: Reader, split: str | None, scenario_filter: Callable[[str], bool] | None = None
+) -> Iterator[FrameOrIssue]:
+    """The frames ``run`` captions: of ``split``, else of the reader's default annotation splits
+    (WOD-E2E: ``training``, as the paper captioned; val's rated frames are GRPO prompts)."""
+    for chosen in [split] if split else reader.default_annotation_splits():
+        if scenario_filter is not None and reader.supports_scenario_filter:
+            yield from reader.iter_frames(chosen, scenario_filter=scenario_filter)  # type: ignore[call-arg]
+        else:
+            yield from reader.iter_frames(chosen)
+
+
 def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[Event]:
     """The events of one partition (``worker`` of ``workers``) of the spec's frames."""
     options = spec.reader_options
@@ -74,11 +86,7 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
     def mine(scenario: str) -> bool:
         return stable_bucket(scenario, workers) == worker
 
-    if partitioned and reader.supports_scenario_filter:
-        frames = reader.iter_frames(spec.split, scenario_filter=mine)  # type: ignore[call-arg]
-    else:
-        frames = reader.iter_frames(spec.split)
-    for item in frames:
+    for item in annotation_frames(reader, spec.split, mine if partitioned else None):
         if isinstance(item, ReaderIssue):
             # Exactly one worker reports an issue: the owner of its scenario (the reader may have
             # skipped that scenario in the other workers), or worker 0 for a dataset-wide issue

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import metadata
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
@@ -31,14 +31,26 @@ OWN_DISTRIBUTION = "poutine-label"
 
 
 # --------------------------------------------------------------------------------------------- readers
+FramePurpose = Literal["annotation", "training"]
+
+
 @dataclass
 class ReaderOptions:
-    """Options every reader understands; ``extra`` carries reader-specific ones (``--reader-opt k=v``)."""
+    """Options every reader understands; ``extra`` carries reader-specific ones (``--reader-opt k=v``).
+
+    ``purpose`` says which frames are wanted. ``annotation`` (``run``): the labeller's frames every
+    ``stride_s``, each with its whole image window (WOD-E2E: 8 cameras at t = -1.0, -0.5, 0 s).
+    ``training`` (``export sft``): every frame every ``stride_s`` that has what a *trainer* sees
+    (WOD-E2E: the three front cameras at t = 0; CoVLA: the front camera at t = -1.0, -0.5, 0 s),
+    with the same keys as annotation frames, so a caption finds its frame. A reader without a
+    distinct training set of views may treat both alike.
+    """
 
     stride_s: float = 1.0
     image_policy: ImagePolicy | None = None  # None: views decode at native size
     cache_dir: Path | None = None
     extra: dict[str, str] = field(default_factory=dict)
+    purpose: FramePurpose = "annotation"
 
 
 class Reader(ABC):
@@ -51,6 +63,14 @@ class Reader(ABC):
 
     dataset_id: ClassVar[str]
     description: ClassVar[str] = ""
+    # Facts about the dataset that the paper's recipe needs (the defaults suit a frames-jsonl-like
+    # dataset whose frames are given one by one):
+    # the recording's frame period; ``export sft`` draws its pool at this stride (None: ``stride_s``).
+    native_stride_s: ClassVar[float | None] = None
+    # the splits ``run`` captions when no --split is given (None: every split present).
+    annotation_splits: ClassVar[tuple[str, ...] | None] = None
+    # the share of the training pool ``export sft`` selects by default (the paper: 0.2 WOD-E2E, 0.1 CoVLA).
+    sft_fraction: ClassVar[float] = 1.0
     # True when iter_frames accepts ``scenario_filter`` and skips other scenarios before reading
     # them (worker processes then split a dataset by scenario without reading it N times).
     supports_scenario_filter: ClassVar[bool] = False
@@ -70,6 +90,15 @@ class Reader(ABC):
         A reader with ``supports_scenario_filter`` also takes a keyword ``scenario_filter``
         (``Callable[[str], bool]``): scenarios for which it returns False are skipped unread.
         """
+
+    def default_annotation_splits(self) -> list[str | None]:
+        """The splits ``run`` walks without ``--split``: ``annotation_splits`` that are present, else
+        every split (``[None]``)."""
+        if self.annotation_splits is None:
+            return [None]
+        present = self.splits()
+        chosen = [s for s in self.annotation_splits if s in present]
+        return list(chosen) if chosen else [None]
 
     def count_frames(self, split: str | None = None) -> int | None:
         """How many frames ``iter_frames(split)`` will yield, if known cheaply (for the ETA)."""

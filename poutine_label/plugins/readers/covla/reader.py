@@ -110,6 +110,10 @@ class _Prepared:
 class CovlaReader(Reader):
     dataset_id: ClassVar[str] = DATASET
     supports_scenario_filter: ClassVar[bool] = True
+    # Training frames have the annotation frames' inputs (the front camera at t = -1.0, -0.5, 0 s,
+    # the rebuilt past and future), so ``purpose`` changes nothing here but the stride the caller asks.
+    native_stride_s: ClassVar[float | None] = 1.0 / FPS
+    sft_fraction: ClassVar[float] = 0.1  # the paper: 10 % of CoVLA frames
     description: ClassVar[str] = "CoVLA full release or Mini as downloaded (videos or PNGs, states, captions)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:

@@ -12,6 +12,11 @@ rater scores (val: the frames RFS is computed on; ``--reader-opt rated_frames=0`
 A frame's views are the 8 cameras at t = -1.0, -0.5 and 0 s (frame index -10, -5, 0), oldest
 first, cameras in the dataset's enum order (FRONT, FRONT_LEFT, FRONT_RIGHT, SIDE_LEFT, SIDE_RIGHT,
 REAR_LEFT, REAR, REAR_RIGHT). Calibrations come from the current record, matched by camera name.
+The paper captions the training split: ``run`` walks ``training`` unless ``--split`` says otherwise.
+
+Training frames (``purpose="training"``, ``export sft``): every ``stride_s`` from the sequence's
+first index (at the native 0.1 s, every record), each with the three front cameras at t = 0 only,
+what the paper's planner sees; keys are the annotation frames' keys.
 
 Values. ``past_xy``/``future_xy`` are the 16 past and 20 future 4 Hz states (an empty future, as in
 test, gives ``future = None``); ``speed_mps`` is the norm of the last past velocity; ``accel_mps2``
@@ -76,6 +81,9 @@ FRAME_HZ = 10
 CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT", "REAR_LEFT", "REAR", "REAR_RIGHT")
 FRONT_CAMERA = "FRONT"
 WINDOW: tuple[tuple[float, int], ...] = ((-1.0, -10), (-0.5, -5), (0.0, 0))  # (t_s, frame index offset)
+# What a trainer sees (the paper: "only the three front-facing camera images from the current frame").
+TRAINING_CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT")
+TRAINING_WINDOW: tuple[tuple[float, int], ...] = ((0.0, 0),)
 PREFERENCE_POINTS = 20
 CLUSTER_FILE = "val_sequence_name_to_scenario_cluster.json"
 _OPTIONS = {"rated_frames": "also yield frames with valid rater scores off the stride grid (1/0, default 1)"}
@@ -183,6 +191,11 @@ def image_ref(shard_name: str, offset: int, camera: str) -> str:
 class WodE2EReader(Reader):
     supports_scenario_filter = True
     dataset_id = DATASET
+    native_stride_s = 1.0 / FRAME_HZ
+    annotation_splits = (
+        "training",
+    )  # the paper captions WOD-E2E (train); val's rated frames are GRPO prompts
+    sft_fraction = 0.2  # the paper: 20 % of WOD-E2E frames
     description = "Waymo Open Dataset vision-based E2E driving: TFRecord shards as downloaded (no TensorFlow)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
@@ -196,6 +209,10 @@ class WodE2EReader(Reader):
             )
         self.step = frames_per_stride(self.options.stride_s)
         self.rated_frames = self.options.extra.get("rated_frames", "1").strip().lower() not in _NO
+        self.training = self.options.purpose == "training"
+        # annotation: 8 cameras at t = -1.0, -0.5, 0 s; training: the 3 front cameras at t = 0
+        self.window = TRAINING_WINDOW if self.training else WINDOW
+        self.cameras = TRAINING_CAMERAS if self.training else CAMERAS
         self.cache_dir = default_cache_dir(self.options.cache_dir)
         self.records = RecordCache()
         self.index_stats = IndexStats()
@@ -284,11 +301,15 @@ class WodE2EReader(Reader):
             return None
 
     def annotation_indices(self, frames: dict[int, IndexEntry]) -> list[int]:
-        """The stride grid from the first index with a full window, plus rated frames."""
+        """The stride grid from the first index with a full window, plus rated frames.
+
+        Training frames need no history: their grid starts at the sequence's first index (at the
+        native 0.1 s stride, every frame of the sequence); rated frames are not added.
+        """
         present = sorted(frames)
-        first = present[0] - WINDOW[0][1]
+        first = present[0] - self.window[0][1]
         targets = set(range(first, present[-1] + 1, self.step))
-        if self.rated_frames:
+        if self.rated_frames and not self.training:
             targets |= {i for i, e in frames.items() if e.has_preference}
         return sorted(targets)
 
@@ -312,7 +333,7 @@ class WodE2EReader(Reader):
         self, key: FrameKey, entry: IndexEntry, frames: dict[int, IndexEntry], category: str | None
     ) -> FrameOrIssue:
         window: list[tuple[float, IndexEntry]] = []
-        for t_s, delta in WINDOW:
+        for t_s, delta in self.window:
             other = frames.get(entry.frame_index + delta)
             if other is None:
                 name = f"{entry.seq_id}-{entry.frame_index + delta:03d}"
@@ -347,11 +368,11 @@ class WodE2EReader(Reader):
     def _views(self, entry: IndexEntry, record: ParsedRecord, t_s: float) -> list[View]:
         if record.duplicate_cameras:
             raise ValueError(f"camera {record.duplicate_cameras[0]} appears twice in frame.images")
-        missing = [c for c in CAMERAS if c not in record.images]
+        missing = [c for c in self.cameras if c not in record.images]
         if missing:
             raise ValueError(f"missing camera image: no {', '.join(missing)} in frame.images")
         views = []
-        for camera in CAMERAS:
+        for camera in self.cameras:
             width, height = record.image_size(camera)
             source = WodImage(
                 image_ref(entry.shard.name, entry.offset, camera),
@@ -390,7 +411,7 @@ class WodE2EReader(Reader):
             for p in record.preference
             if p.score is not None and p.score >= 0 and min(len(p.pos_x), len(p.pos_y)) > 0
         )
-        calibrations = {camera: record.calibration(camera) for camera in CAMERAS}
+        calibrations = {camera: record.calibration(camera) for camera in self.cameras}
         extras: dict[str, Any] = {"context_name": entry.name, "record": f"{entry.shard.name}@{entry.offset}"}
         if record.intent not in INTENT_NAMES:
             extras["intent_value"] = record.intent

@@ -1,0 +1,91 @@
+"""Token lengths of exported samples, so that a trainer's length limits can be set from them.
+
+Trainers cut or drop what exceeds their limits, often silently or with defaults far below these
+samples (verl's ``data.max_prompt_length`` is 512 and filters every GRPO prompt of about 1.4 K
+tokens; its SFT ``max_length`` of 1024 with ``truncation="error"`` rejects a 2.7 K-token chain of
+thought). The export therefore measures every sample as Qwen2.5-VL sees it and reports the longest:
+
+* image tokens by the Qwen2.5-VL resize rule on the written image's size, plus the two delimiters;
+* text tokens with a tokenizer when one is given (``--tokenizer``), plus 5 tokens per turn for the
+  chat template (``<|im_start|>``, role, newline, ``<|im_end|>``, newline) and 3 for the generation
+  prompt; without one, the UTF-8 byte count, an upper bound for any byte-level BPE tokenizer (each
+  token covers at least one byte), labelled as such.
+
+``prompt`` is what a GRPO or trajectory-only prompt holds (system and first user turn, with the
+generation prompt); ``sample`` is the whole conversation (what SFT's ``max_length`` must cover).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from poutine_label.export.samples import Sample
+from poutine_label.export.sft import IMAGE_TAG
+from poutine_label.images import image_tokens
+
+TURN_OVERHEAD = 5
+GENERATION_PROMPT = 3
+IMAGE_DELIMITERS = 2
+
+
+@dataclass
+class Longest:
+    tokens: int = 0
+    key: str | None = None
+
+    def offer(self, tokens: int, key: str) -> None:
+        if tokens > self.tokens:
+            self.tokens, self.key = tokens, key
+
+
+@dataclass
+class LengthMeter:
+    """Measures each sample; ``image_size`` maps an export image path to its (width, height)."""
+
+    image_size: Callable[[str], tuple[int, int]]
+    tokenizer: Any | None = None
+    tokenizer_name: str | None = None
+    prompt: Longest = field(default_factory=Longest)
+    sample: Longest = field(default_factory=Longest)
+
+    def _text_tokens(self, text: str) -> int:
+        if self.tokenizer is None:
+            return len(text.encode("utf-8"))
+        tok = getattr(self.tokenizer, "tokenizer", self.tokenizer)
+        return len(tok(text, add_special_tokens=False)["input_ids"])
+
+    def _turn(self, content: str, images: list[str]) -> int:
+        pieces = content.split(IMAGE_TAG)
+        tokens = TURN_OVERHEAD + sum(self._text_tokens(p) for p in pieces if p)
+        for path in images[: len(pieces) - 1]:
+            tokens += IMAGE_DELIMITERS + image_tokens(*self.image_size(path))
+        return tokens
+
+    def add(self, sample: Sample) -> None:
+        images = list(sample.images)
+        total = 0
+        prompt = None
+        for i, message in enumerate(sample.messages):
+            n_images = message["content"].count(IMAGE_TAG)
+            total += self._turn(message["content"], images[:n_images])
+            images = images[n_images:]
+            if i == 1:  # system + first user turn
+                prompt = total + GENERATION_PROMPT
+        if sample.kind == "grpo":
+            total += GENERATION_PROMPT
+        self.prompt.offer(prompt if prompt is not None else total, sample.key)
+        self.sample.offer(total, sample.key)
+
+    def to_json(self) -> dict[str, Any]:
+        counted = (
+            f"tokenizer {self.tokenizer_name}" if self.tokenizer is not None else "upper bound (UTF-8 bytes)"
+        )
+        return {
+            "longest_prompt_tokens": self.prompt.tokens,
+            "longest_prompt_key": self.prompt.key,
+            "longest_sample_tokens": self.sample.tokens,
+            "longest_sample_key": self.sample.key,
+            "text_tokens": counted,
+        }
