@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import jsonschema
 import pytest
@@ -61,7 +63,9 @@ def test_demo_run_stores_only_schema_valid_captions_and_is_idempotent(runner, de
     for row in rows:
         validator.validate(json.loads(row["answer_json"]))
         assert row["engine"] == "transformers" and row["model"] == "tiny-qwen2.5-vl-random"
-        assert row["completion_tokens"] > 0 and row["image_tokens"] == 773
+        assert (
+            row["completion_tokens"] > 0 and row["image_tokens"] == 772
+        )  # the front view under the 512 x 512 budget
 
     again = json.loads(runner.invoke(app, run_args(demo, demo.store)).stdout)
     assert again["captions"] == 0 and again["failures"] == 0 and again["already_done"] == 6
@@ -71,11 +75,62 @@ def test_demo_run_stores_only_schema_valid_captions_and_is_idempotent(runner, de
         runner.invoke(app, ["inspect", "summary", "--store", str(demo.store), "--format", "json"]).stdout
     )
     assert summary["captions"] == report["captions"]
-    exported = runner.invoke(app, ["export", "sft", "--store", str(demo.store), "--out", str(demo.export)])
+    exported = runner.invoke(
+        app,
+        [
+            "export",
+            "sft",
+            "--store",
+            str(demo.store),
+            "--out",
+            str(demo.export),
+            "--tokenizer",
+            str(demo.model),
+        ],
+    )
     assert exported.exit_code == 0, exported.output
     rows = [json.loads(line) for line in (demo.export / "sft.jsonl").read_text().splitlines()]
-    assert len(rows) == report["captions"] + report["failures"]  # every train frame; captions as CoT
-    assert sum(len(r["messages"]) == 9 for r in rows) == report["captions"]
+    # frames-jsonl: every train frame (fraction 1), half of them with their caption (the paper's share)
+    assert len(rows) == report["captions"] + report["failures"] == 6
+    exported_summary = json.loads(exported.stdout)
+    assert sum(len(r["messages"]) == 9 for r in rows) == exported_summary["cot"] == 3
+    check_readme_lengths_cover(exported_summary["lengths"])
+
+
+def _readme_numbers(pattern: str) -> list[int]:
+    text = (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+    found = [int(n) for n in re.findall(pattern, text)]
+    assert found, f"the README sets no {pattern}"
+    return found
+
+
+def check_readme_lengths_cover(lengths: dict) -> None:
+    """The length limits the README's trainer commands set cover the demo's longest sample and prompt
+    (counted with the demo model's tokenizer, whose small vocabulary counts more than Qwen's)."""
+    assert lengths["text_tokens"].startswith("tokenizer ")
+    sample_limits = [
+        *_readme_numbers(r"cutoff_len: (\d+)"),  # LLaMA-Factory
+        *_readme_numbers(r"(?s)swift sft .*?--max_length (\d+)"),  # ms-swift SFT
+        *_readme_numbers(r"data\.max_length=(\d+)"),  # verl SFT
+        *_readme_numbers(r"SFTConfig\(.*?max_length=(\d+)"),  # TRL
+    ]
+    prompt_limits = [
+        *_readme_numbers(r"data\.max_prompt_length=(\d+)"),  # verl GRPO
+        *_readme_numbers(r"(?s)swift rlhf .*?--max_length (\d+)"),  # ms-swift GRPO (the prompt)
+    ]
+    assert min(sample_limits) >= lengths["longest_sample_tokens"] > 0, (sample_limits, lengths)
+    assert min(prompt_limits) >= lengths["longest_prompt_tokens"] > 0, (prompt_limits, lengths)
+
+
+def test_readme_trainer_commands_use_the_flags_of_the_versions_they_name():
+    text = (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+    for version in ("LLaMA-Factory 0.9.5", "ms-swift 4.6.0", "TRL 1.20.0", "verl 0.9.1"):
+        assert version in text
+    assert "--train_type" not in text.replace("(`--train_type` is rejected)", "")
+    assert text.count("--tuner_type full") == 2
+    assert "reward.custom_reward_function.path=" in text and "actor_rollout_ref.rollout.name=vllm" in text
+    assert "-m verl.trainer.sft_trainer" in text and "data.multiturn.enable" not in text
+    assert "qwen-vl-utils msgspec" in text
 
 
 def test_truncated_model_answers_become_failures_with_raw_text(runner, demo, tmp_path):

@@ -11,8 +11,9 @@ thought). The export therefore measures every sample as Qwen2.5-VL sees it and r
   prompt; without one, the UTF-8 byte count, an upper bound for any byte-level BPE tokenizer (each
   token covers at least one byte), labelled as such.
 
-``prompt`` is what a GRPO or trajectory-only prompt holds (system and first user turn, with the
-generation prompt); ``sample`` is the whole conversation (what SFT's ``max_length`` must cover).
+``prompt`` is the trajectory-only prompt of a trajectory-only or GRPO sample (system and user turn,
+with the generation prompt: what GRPO's prompt length limit must cover); ``sample`` is the whole
+conversation of any sample (what SFT's ``max_length`` or ``cutoff_len`` must cover).
 """
 
 from __future__ import annotations
@@ -66,16 +67,14 @@ class LengthMeter:
     def add(self, sample: Sample) -> None:
         images = list(sample.images)
         total = 0
-        prompt = None
         for i, message in enumerate(sample.messages):
             n_images = message["content"].count(IMAGE_TAG)
             total += self._turn(message["content"], images[:n_images])
             images = images[n_images:]
-            if i == 1:  # system + first user turn
-                prompt = total + GENERATION_PROMPT
+            if i == 1 and sample.kind in ("trajectory", "grpo"):  # system + the user turn
+                self.prompt.offer(total + GENERATION_PROMPT, sample.key)
         if sample.kind == "grpo":
             total += GENERATION_PROMPT
-        self.prompt.offer(prompt if prompt is not None else total, sample.key)
         self.sample.offer(total, sample.key)
 
     def to_json(self) -> dict[str, Any]:
