@@ -58,7 +58,8 @@ def test_dry_run_without_a_tokenizer_reports_image_tokens(runner, demo_dataset, 
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert data["frames"] == 6 and data["skipped"] == 2
-    assert data["image_tokens"] == 6 * (323 + 8 * 54 + 18) and data["text_tokens"] is None
+    # the 960 x 600 front view under the 512 x 512 budget is 644 x 392: 23 x 14 = 322 tokens
+    assert data["image_tokens"] == 6 * (322 + 8 * 54 + 18) and data["text_tokens"] is None
 
 
 def test_estimate_arithmetic():

@@ -90,7 +90,14 @@ def test_prompt_shows_image_tokens(runner, demo_dataset):
     data = json.loads(result.stdout)
     assert data["system"].startswith("You are an expert labeller of driving scenarios.")
     assert data["user"].count("<image>") == 9
-    assert data["image_tokens"] == 323 + 8 * 54 + 2 * 9
+    assert data["image_tokens"] == 322 + 8 * 54 + 2 * 9  # 960 x 600 -> 644 x 392 (W x H)
+    front = next(i for i in data["images"] if i["camera"] == "FRONT" and i["t_s"] == 0.0)
+    assert (front["native_width"], front["native_height"], front["width"], front["height"]) == (
+        960,
+        600,
+        644,
+        392,
+    )
 
 
 def test_errors_are_one_line_with_a_next_step(runner, tmp_path):
@@ -145,8 +152,10 @@ def test_run_inspect_export_with_the_scripted_engine(runner, demo_dataset, tmp_p
     exported = runner.invoke(app, ["export", "sft", "--store", str(store), "--out", str(out)])
     assert exported.exit_code == 0, exported.output
     rows = [json.loads(line) for line in (out / "sft.jsonl").read_text().splitlines()]
-    assert len(rows) == 6
-    messages = rows[0]["messages"]
+    assert len(rows) == 6  # frames-jsonl: every frame, half of them with their caption (share 0.5)
+    cot = [r for r in rows if len(r["messages"]) == 9]
+    assert len(cot) == 3 and json.loads(exported.stdout)["datasets"]["frames-jsonl"]["captions_used"] == 3
+    messages = cot[0]["messages"]
     assert [m["role"] for m in messages] == ["system"] + ["user", "assistant"] * 4
     assert messages[1]["content"].count("<image>") == len(rows[0]["images"]) == 3
     assert all((out / p).is_file() for p in rows[0]["images"])
@@ -166,8 +175,8 @@ def test_bad_option_values_are_usage_errors(runner, demo_dataset, tmp_path):
             str(tmp_path / "s"),
             "-m",
             "x",
-            "--current-front-size",
+            "--current-front-pixels",
             "big",
         ],
     )
-    assert result.exit_code == 1 and "WIDTHxHEIGHT" in result.stderr
+    assert result.exit_code == 1 and "pixel budget" in result.stderr

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,7 @@ from export_fixtures import read_jsonl
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
+from poutine_label.images import smart_resize
 from poutine_label.store import CaptionStore
 from poutine_label.synthetic.wod_e2e import SequenceSpec, write_wod_e2e_dataset
 
@@ -125,3 +127,66 @@ def test_covla_default_fraction_is_the_papers(tmp_path):
 
 def _readme() -> str:
     return (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+
+
+def test_prompt_shows_each_image_w_x_h_under_the_budget(captioned, tmp_path):
+    truth, _, _ = captioned
+    result = CliRunner().invoke(app, ["prompt", "-d", "wod-e2e", "--root", str(truth.root)])
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.stdout.splitlines() if " -> " in line and "tokens" in line]
+    assert len(lines) == 24
+    front = [line for line in lines if line.startswith("t=+0.0 s FRONT:")]
+    assert front == ["t=+0.0 s FRONT: 972x1079 -> 476x532 px (W x H) -> 323 tokens"]
+    others = [line for line in lines if line not in front]
+    for line in others:  # within 256 x 256, aspect kept
+        native, shown = re.search(r": (\d+x\d+) -> (\d+x\d+) px \(W x H\)", line).groups()
+        (nw, nh), (w, h) = (tuple(map(int, v.split("x"))) for v in (native, shown))
+        assert max(w, h) == 256 and abs(w / h - nw / nh) < 0.01, line
+
+    from poutine_label.synthetic.covla import write_covla_dataset
+
+    root = write_covla_dataset(tmp_path / "covla", scenarios=("curve_left",)).root
+    result = CliRunner().invoke(app, ["prompt", "-d", "covla", "--root", str(root), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    images = json.loads(result.stdout)["images"]
+    assert [(i["width"], i["height"]) for i in images] == [(256, 160), (256, 160), (644, 392)]
+    assert (images[-1]["native_width"], images[-1]["native_height"]) == (1928, 1208)
+    # a smaller budget is a budget, not a size: aspect kept
+    result = CliRunner().invoke(
+        app,
+        [
+            "prompt",
+            "-d",
+            "covla",
+            "--root",
+            str(root),
+            "--format",
+            "json",
+            "--current-front-pixels",
+            "100000",
+        ],
+    )
+    w, h = (json.loads(result.stdout)["images"][-1][k] for k in ("width", "height"))
+    assert w * h <= 100000 and (h, w) == smart_resize(1208, 1928, max_pixels=100000)
+
+
+def test_dry_run_lists_w_x_h_per_image(captioned):
+    truth, _, _ = captioned
+    args = [
+        "run",
+        "-d",
+        "wod-e2e",
+        "--root",
+        str(truth.root),
+        "--store",
+        "unused",
+        "--dry-run",
+        "--limit",
+        "1",
+    ]
+    result = CliRunner().invoke(app, args, env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    assert "images (W x H px)" in result.stdout and "476x532" in result.stdout
+    result = CliRunner().invoke(app, [*args, "--format", "json"])
+    sizes = json.loads(result.stdout)["per_frame"][0]["images_wxh"]
+    assert len(sizes) == 24 and sizes[16] == "476x532" and sizes.count("476x532") == 1

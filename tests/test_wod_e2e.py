@@ -235,8 +235,21 @@ def test_run_end_to_end_with_the_scripted_engine(wod, cache, tmp_path, scripted_
     )
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
+    # without --split: the training split only, as the paper captioned WOD-E2E
+    training = sum(t.split == "training" for t in wod.frames)
+    assert (report["captions"], report["skipped"], report["bad_input"]) == (training, 0, 0)
+    assert {r["split"] for r in CaptionStore.open(store).iter_captions()} == {"training"}
+    for split in ("val", "test"):
+        result = CliRunner().invoke(
+            app,
+            [
+                *("run", "--dataset", "wod-e2e", "--root", str(wod.root), "--store", str(store)),
+                *("--engine", "scripted", "--model", "scripted-model", "--format", "json", "--split", split),
+            ],
+        )
+        assert result.exit_code == 0, result.output
     tests = sum(t.future is None for t in wod.frames)
-    assert (report["captions"], report["skipped"], report["bad_input"]) == (len(wod.frames) - tests, tests, 0)
+    assert CaptionStore.open(store).count("captions") == len(wod.frames) - tests
     con = CaptionStore.open(store).connect()
     skipped = con.execute("SELECT frame_key, reason FROM frames WHERE status = 'skipped'").fetchall()
     assert sorted(k for k, _ in skipped) == sorted(t.key for t in wod.frames if t.future is None)
