@@ -4,7 +4,7 @@ Run as ``python -m bench.bench_wod_reader``. Prints one JSON line per figure:
 
 * ``prepare_frames_per_s`` for ``method = "dct_scaled"``: the reader's path. Read the three records of a
   frame (CRC-checked, parsed), then decode the 24 views straight to the paper's sizes (current front
-  532 x 476, others within 256 x 256) with JPEG DCT scaling;
+  476 x 532 W x H under the 512 x 512 pixel budget, others within 256 x 256) with JPEG DCT scaling;
 * ``prepare_frames_per_s`` for ``method = "full_decode_then_resize"``: the baseline, measured in the
   same run on the same frames. The same records are read, every JPEG is decoded at full size and
   then resized to the same target size with the same filter;

@@ -73,7 +73,7 @@ def prompt_tokens(prepared: PreparedPrompt, tokenizer: Any | None = None) -> dic
 
 
 def sizes_summary(sizes: Iterable[str]) -> str:
-    """``476x532 + 23 x 230x256``: distinct W x H sizes in first-seen order, with their counts."""
+    """``16 x 231x256 + 476x532 + 7 x 231x256``: distinct W x H sizes in first-seen order, with their counts."""
     counts: dict[str, int] = {}
     for size in sizes:
         counts[size] = counts.get(size, 0) + 1

@@ -174,8 +174,8 @@ def apply_resize(img: Image.Image, resize: Resize | None) -> Image.Image:
 def _decode_jpeg_scaled(data: bytes, native: tuple[int, int], target: tuple[int, int]) -> Image.Image | None:
     """libjpeg-turbo's scaled decoding (M/8 for M = 1..8) to the smallest size covering ``target``.
 
-    Finer steps than Pillow's draft mode (1/2, 1/4, 1/8): a 972 x 1079 camera wanted at 532 x 476
-    decodes at 5/8 instead of full size. Returns None when the image is not a plain JPEG that
+    Finer steps than Pillow's draft mode (1/2, 1/4, 1/8): a 972 x 1079 camera wanted at 476 x 532
+    decodes at 1/2 (486 x 540) instead of full size. Returns None when the image is not a plain JPEG that
     simplejpeg accepts (CMYK, arithmetic coding...), so the caller falls back to Pillow.
     """
     if simplejpeg is None:

@@ -54,6 +54,11 @@ def wod_dataset(factory: pytest.TempPathFactory) -> WodE2ETruth:
 
 
 def _run(root: Path, store: Path, *extra: str) -> dict[str, Any]:
+    return run_scripted(root, store, "--shard", "0/2", *extra)
+
+
+def run_scripted(root: Path, store: Path, *extra: str) -> dict[str, Any]:
+    """``poutine-label run`` on a WOD-E2E root with the scripted engine; returns the report."""
     from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall
 
     site = store.parent / f"site-{store.name}"
@@ -65,7 +70,7 @@ def _run(root: Path, store: Path, *extra: str) -> dict[str, Any]:
     )
     try:
         args = ["run", "-d", "wod-e2e", "--root", str(root), "--store", str(store), "-e", "scripted"]
-        args += ["-m", "scripted-model", "--workers", "0", "--shard", "0/2", "--format", "json", *extra]
+        args += ["-m", "scripted-model", "--workers", "0", "--format", "json", *extra]
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0, result.output
         return json.loads(result.stdout)

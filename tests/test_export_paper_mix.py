@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 
 import pytest
-from export_fixtures import read_jsonl
+from export_fixtures import read_jsonl, run_scripted
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
@@ -31,29 +31,11 @@ SEQUENCES = (
 
 @pytest.fixture(scope="module")
 def captioned(tmp_path_factory):
-    from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall
-
     base = tmp_path_factory.mktemp("paper-mix")
     os.environ.setdefault("POUTINE_LABEL_CACHE", str(base / "cache"))
     truth = write_wod_e2e_dataset(base / "download", sequences=SEQUENCES)
     store = base / "store"
-    site = base / "site"
-    install_distribution(
-        site,
-        "poutine-label-papermix",
-        {"poutine_label.engines": {"scripted": "scripted_mix_engine:ScriptedEngine"}},
-        {"scripted_mix_engine": FAKE_ENGINE_SOURCE},
-    )
-    try:
-        args = ["run", "-d", "wod-e2e", "--root", str(truth.root), "--store", str(store), "-e", "scripted"]
-        result = CliRunner().invoke(
-            app, [*args, "-m", "scripted-model", "--workers", "0", "--format", "json"]
-        )
-        assert result.exit_code == 0, result.output
-        report = json.loads(result.stdout)
-    finally:
-        uninstall(site)
-    return truth, store, report
+    return truth, store, run_scripted(truth.root, store)
 
 
 def test_run_captions_the_training_split_by_default(captioned):
