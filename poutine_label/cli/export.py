@@ -8,12 +8,10 @@ from typing import Annotated
 
 import typer
 
-from poutine_label.budget import load_tokenizer
 from poutine_label.cli.options import parse_kv, size_option
 from poutine_label.cli.output import emit_json, stderr
 from poutine_label.export import Conditioning, export_grpo, export_sft, resolve_dataset
 from poutine_label.export.exporter import DEFAULT_CAPTION_SHARE, sft_summary_line
-from poutine_label.export.lengths import LengthMeter
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
@@ -55,12 +53,6 @@ Tokenizer = Annotated[
         help="count text tokens with this local tokenizer or model folder (default: a UTF-8 byte upper bound)",
     ),
 ]
-
-
-def _meter(tokenizer: str | None) -> LengthMeter:
-    if tokenizer is None:
-        return LengthMeter(lambda _: (0, 0))
-    return LengthMeter(lambda _: (0, 0), load_tokenizer(tokenizer), tokenizer)
 
 
 @app.command("sft")
@@ -119,7 +111,7 @@ def sft(
         conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
         max_size=size_option(max_size, "--max-size"),
         drop_flagged=drop_flagged,
-        lengths=_meter(tokenizer),
+        tokenizer=tokenizer,
     )
     emit_json(summary)
     stderr().print(sft_summary_line(summary), markup=False, highlight=False)
@@ -163,7 +155,7 @@ def grpo(
         seed=seed,
         conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
         max_size=size_option(max_size, "--max-size"),
-        lengths=_meter(tokenizer),
+        tokenizer=tokenizer,
     )
     emit_json(summary)
     lengths = summary["lengths"]

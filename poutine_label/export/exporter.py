@@ -102,7 +102,7 @@ def export_sft(
     conditioning: Conditioning = Conditioning(),
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
     drop_flagged: bool = False,
-    lengths: LengthMeter | None = None,
+    tokenizer: str | None = None,
 ) -> dict[str, Any]:
     """SFT samples: chain of thought where a selected frame uses its caption, trajectory-only otherwise.
 
@@ -113,6 +113,8 @@ def export_sft(
     trajectory-only samples of frames without one (:mod:`~poutine_label.export.selection`). With
     no store every sample is trajectory-only. Only the reader's training split is walked unless
     ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged.
+    ``tokenizer`` (a local tokenizer or model folder) counts the samples' text tokens
+    (:mod:`~poutine_label.export.lengths`).
     """
     reader, pool_stride = spec.open_training_pool(max_size)
     if fraction is None:
@@ -127,8 +129,7 @@ def export_sft(
     share = caption_share if store is not None else 0.0
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
-    lengths = lengths or LengthMeter(builder.images.size)
-    lengths.image_size = builder.images.size
+    lengths = LengthMeter.for_images(builder.images, tokenizer)
     writer = writer_cls(out_dir, name, "sft")
     stats = WalkStats()
     counts: Counter[str] = Counter()
@@ -216,7 +217,7 @@ def export_sft(
         "warnings": _sft_warnings(per_dataset, share, store is not None),
         "settings": {
             "fraction": fraction,
-            "caption_share": caption_share if store is not None else 0.0,
+            "caption_share": share,
             "seed": seed,
             "drop_flagged": drop_flagged,
             "intent": conditioning.intent,
@@ -279,7 +280,7 @@ def export_grpo(
     seed: int = 0,
     conditioning: Conditioning = Conditioning(),
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
-    lengths: LengthMeter | None = None,
+    tokenizer: str | None = None,
 ) -> dict[str, Any]:
     """GRPO prompts of every frame with valid rated trajectories, with the RFS reward inputs.
 
@@ -293,8 +294,7 @@ def export_grpo(
     reader = spec.open(max_size)
     chosen_splits = choose_splits(reader, splits, None)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
-    lengths = lengths or LengthMeter(builder.images.size)
-    lengths.image_size = builder.images.size
+    lengths = LengthMeter.for_images(builder.images, tokenizer)
     stats = WalkStats()
     by_scenario: dict[str, list[Sample]] = {}
     for scenario, frames in scenario_groups(reader, chosen_splits, stats):

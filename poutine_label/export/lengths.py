@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from poutine_label.export.images import ImageWriter
 from poutine_label.export.samples import Sample
 from poutine_label.export.sft import IMAGE_TAG
 from poutine_label.images import image_tokens
@@ -50,6 +51,15 @@ class LengthMeter:
     tokenizer_name: str | None = None
     prompt: Longest = field(default_factory=Longest)
     sample: Longest = field(default_factory=Longest)
+
+    @classmethod
+    def for_images(cls, images: ImageWriter, tokenizer: str | None = None) -> LengthMeter:
+        """A meter for the images ``images`` writes; text counted with ``tokenizer`` if given."""
+        if tokenizer is None:
+            return cls(images.size)
+        from poutine_label.budget import load_tokenizer
+
+        return cls(images.size, load_tokenizer(tokenizer), tokenizer)
 
     def _text_tokens(self, text: str) -> int:
         if self.tokenizer is None:
