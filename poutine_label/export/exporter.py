@@ -248,8 +248,10 @@ def _sft_warnings(d: dict[str, Any], share: float, has_store: bool) -> list[str]
     unused = d["captions_available"] - d["captions_used"]
     if has_store and unused and share > 0:
         out.append(
-            f"{unused} of {d['captions_available']} captions are not used (the fraction selects fewer "
-            "frames than twice the captions; raise --fraction to use them)"
+            f"{unused} of {d['captions_available']} captions are not used: the selection asks for fewer "
+            "chain-of-thought samples than there are captions ("
+            + ("raise --fraction to use them" if d["fraction"] < 1 else "raise --caption-share to use them")
+            + ")"
         )
     return out
 
@@ -264,7 +266,13 @@ def sft_summary_line(summary: dict[str, Any]) -> str:
             f"{d['cot']} chain of thought ({d['captions_used']} / {d['captions_available']} captions used), "
             f"{d['trajectory']} trajectory-only; longest sample "
             f"{summary['lengths']['longest_sample_tokens']} tokens, longest prompt "
-            f"{summary['lengths']['longest_prompt_tokens']} ({summary['lengths']['text_tokens']})"
+            f"{summary['lengths']['longest_prompt_tokens']} ({summary['lengths']['text_tokens']}"
+            + (
+                ""
+                if summary["lengths"]["text_tokens"].startswith("tokenizer")
+                else "; --tokenizer DIR counts exactly"
+            )
+            + ")"
         )
     return "\n".join(lines + [f"warning: {w}" for w in summary.get("warnings", [])])
 
