@@ -30,7 +30,7 @@ def _count(dataset, root, reader_options, split, limit, shards) -> int | None:
     """Frames to expect (for the ETA), when the reader can count them cheaply."""
     try:
         reader = open_reader(dataset, root, reader_options)
-        counts = [reader.count_frames(s) for s in ([split] if split else reader.default_annotation_splits())]
+        counts = [reader.count_frames(s) for s in reader.default_annotation_splits(split)]
     except Exception:  # the count is a nicety; the run reports real errors itself
         return None
     if any(c is None for c in counts):

@@ -68,7 +68,7 @@ def annotation_frames(
 ) -> Iterator[FrameOrIssue]:
     """The frames ``run`` captions: of ``split``, else of the reader's default annotation splits
     (WOD-E2E: ``training``, as the paper captioned; val's rated frames are GRPO prompts)."""
-    for chosen in [split] if split else reader.default_annotation_splits():
+    for chosen in reader.default_annotation_splits(split):
         if scenario_filter is not None and reader.supports_scenario_filter:
             yield from reader.iter_frames(chosen, scenario_filter=scenario_filter)  # type: ignore[call-arg]
         else:

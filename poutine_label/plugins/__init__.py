@@ -91,14 +91,16 @@ class Reader(ABC):
         (``Callable[[str], bool]``): scenarios for which it returns False are skipped unread.
         """
 
-    def default_annotation_splits(self) -> list[str | None]:
-        """The splits ``run`` walks without ``--split``: ``annotation_splits`` that are present, else
-        every split (``[None]``)."""
+    def default_annotation_splits(self, split: str | None = None) -> list[str | None]:
+        """The splits ``run`` walks: ``[split]`` when given, else the ``annotation_splits`` that are
+        present, else every split (``[None]``)."""
+        if split:
+            return [split]
         if self.annotation_splits is None:
             return [None]
         present = self.splits()
         chosen = [s for s in self.annotation_splits if s in present]
-        return list(chosen) if chosen else [None]
+        return chosen or [None]
 
     def count_frames(self, split: str | None = None) -> int | None:
         """How many frames ``iter_frames(split)`` will yield, if known cheaply (for the ETA)."""
