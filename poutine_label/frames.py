@@ -13,7 +13,9 @@ Conventions (shared by every reader):
 
 Readers own their on-disk formats; nobody downstream parses them. A reader reports bad input as a
 :class:`ReaderIssue` in its frame stream instead of raising, so the caller decides whether to skip
-(the default) or stop (``--strict``).
+(the default) or stop (``--strict``). A frame checks all its values on construction
+(``poutine_label.columns``: exact types, ranges, finiteness, image sizes), so a reader only has
+to turn the ``ValueError`` of a bad frame into an issue naming its file and record.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from poutine_label.columns import INT32_MAX, INTENTS, validate_frame
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -37,8 +41,6 @@ TRAJECTORY_HZ = 4.0
 PAST_TIMES_S: tuple[float, ...] = tuple(-(PAST_STEPS - 1 - i) / TRAJECTORY_HZ for i in range(PAST_STEPS))
 FUTURE_TIMES_S: tuple[float, ...] = tuple((i + 1) / TRAJECTORY_HZ for i in range(FUTURE_STEPS))
 IMAGE_WINDOW_S: tuple[float, ...] = (-1.0, -0.5, 0.0)
-
-INTENTS = ("UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT")
 
 _KEY_PART = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
@@ -57,8 +59,9 @@ class FrameKey:
             value = getattr(self, name)
             if not isinstance(value, str) or not _KEY_PART.match(value):
                 raise ValueError(f"FrameKey.{name} must match [A-Za-z0-9_.-]+, got {value!r}")
-        if not isinstance(self.frame_index, int) or self.frame_index < 0:
-            raise ValueError(f"FrameKey.frame_index must be a non-negative int, got {self.frame_index!r}")
+        index = self.frame_index
+        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index <= INT32_MAX:
+            raise ValueError(f"FrameKey.frame_index must be an int in [0, {INT32_MAX}], got {index!r}")
 
     def __str__(self) -> str:
         return f"{self.dataset}/{self.split}/{self.scenario_id}/{self.frame_index}"
@@ -145,6 +148,8 @@ class Frame:
     preference: tuple[RatedTrajectory, ...] = ()
     calibrations: Mapping[str, CameraCalibration] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
+    # Where the frame was read (file, record), so that a later stage can name it in an issue.
+    origin: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
         self.past_xy = _as_xy(self.past_xy, PAST_STEPS, "past_xy", self.key)
@@ -156,10 +161,16 @@ class Frame:
             raise ValueError(f"{self.key}: a frame needs at least one view")
         if not any(v.camera == self.front_camera and v.t_s == 0.0 for v in self.views):
             raise ValueError(f"{self.key}: no current ({self.front_camera}, t=0) view")
+        # Every value, against the store's column model: what passes here cannot fail at a flush.
+        validate_frame(self)
 
     @property
     def current_front(self) -> View:
         return next(v for v in self.views if v.camera == self.front_camera and v.t_s == 0.0)
+
+    def where(self) -> tuple[str, str]:
+        """(file, record) for an issue about this frame: its origin, else its key."""
+        return self.origin if self.origin is not None else (str(self.key), "")
 
     def view_order(self) -> list[View]:
         """Views in prompt order: oldest first, then by the reader's camera order."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -40,6 +41,47 @@ QWEN_MAX_PIXELS = 28 * 28 * 1280  # the Qwen2.5-VL image processor's default cap
 
 DEFAULT_CURRENT_FRONT_PIXELS = 512 * 512
 DEFAULT_OTHER_MAX = (256, 256)
+# The largest image (width x height) a reader or decoder accepts: bigger is a decompression bomb
+# or a wrong header, refused with a named reason (``--max-image-pixels``). 8K video is 33 MP.
+DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
+_pixel_limit = DEFAULT_MAX_IMAGE_PIXELS
+Image.MAX_IMAGE_PIXELS = DEFAULT_MAX_IMAGE_PIXELS
+
+
+def pixel_limit() -> int:
+    """The pixel limit in force in this process (see :func:`set_pixel_limit`)."""
+    return _pixel_limit
+
+
+def set_pixel_limit(pixels: int) -> None:
+    """Set this process's pixel limit; Pillow's own bomb guard follows it (it raises past 2x)."""
+    global _pixel_limit
+    if not isinstance(pixels, int) or isinstance(pixels, bool) or pixels < 1:
+        raise ValueError(f"the pixel limit must be a positive integer, got {pixels!r}")
+    _pixel_limit = pixels
+    Image.MAX_IMAGE_PIXELS = pixels
+
+
+def open_image(data: bytes | Path) -> Image.Image:
+    """Open an image (header only) and refuse it when it is over the pixel limit.
+
+    Pillow's ``DecompressionBombError`` (raised past twice its limit) becomes ``InvalidValue`` too,
+    so a caller catches one ``ValueError`` for every image that must not be decoded.
+    """
+    from poutine_label.columns import InvalidValue, check_pixels
+
+    try:
+        with warnings.catch_warnings():  # past the limit is refused below; Pillow's warning adds nothing
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data) if isinstance(data, bytes) else data)
+    except Image.DecompressionBombError as exc:
+        raise InvalidValue(f"image over the pixel limit of {_pixel_limit:,} px ({exc})") from None
+    try:
+        check_pixels(*img.size, _pixel_limit)
+    except InvalidValue:
+        img.close()
+        raise
+    return img
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,7 +235,7 @@ def decode_image_bytes(data: bytes, resize: Resize | None = None) -> Image.Image
     The output size is computed from the native size, before DCT scaling shrinks the image, so it
     is the same with or without scaling (and equals ``resize.output_size(native)``).
     """
-    img = Image.open(io.BytesIO(data))
+    img = open_image(data)
     if resize is None:
         img.load()
         return apply_resize(img, None)

@@ -103,6 +103,10 @@ class PromptTemplate:
         )
 
 
+class UnknownVariantError(ConfigError):
+    """A frame or option names a prompt variant the prompt folder does not have."""
+
+
 @lru_cache(maxsize=32)
 def load_prompt(
     name: str = "annotation", variant: str = "default", directory: str | None = None
@@ -114,7 +118,7 @@ def load_prompt(
     manifest = tomllib.loads(manifest_path.read_text(encoding="utf-8"))
     variants: dict[str, dict[str, str]] = manifest.get("variants", {})
     if variant not in variants:
-        raise ConfigError(
+        raise UnknownVariantError(
             f"prompt {name!r} has no variant {variant!r}",
             hint=f"variants in {manifest_path}: {sorted(variants)}",
         )

@@ -57,7 +57,7 @@ def test_bad_records_are_reported_with_file_line_and_reason(demo_dataset, tmp_pa
     items = list(open_reader("frames-jsonl", root).iter_frames())
     issues = [i for i in items if isinstance(i, ReaderIssue)]
     assert [i.record for i in issues] == ["line 2", "line 3", "line 4"]
-    assert "past_xy must have shape (16, 2)" in issues[0].reason
+    assert issues[0].reason.startswith("past: ") and "at least 16 items" in issues[0].reason
     assert "not found" in issues[1].reason
     assert "invalid JSON" in issues[2].reason
     assert issues[0].key == "demo/train/demo-00-straight/10"

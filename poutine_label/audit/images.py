@@ -62,7 +62,7 @@ class ReportImages:
         key = (dataset, root)
         if key not in self._readers:
             options = config.get("reader_options") or {}
-            extra = {k: str(v) for k, v in options.items() if k != "stride_s"}
+            extra = {k: str(v) for k, v in options.items() if k not in ("stride_s", "max_image_pixels")}
             try:
                 self._readers[key] = open_reader(
                     dataset,

@@ -8,11 +8,13 @@ from typing import Annotated
 
 import typer
 
-from poutine_label.cli.options import parse_kv
+from poutine_label.cli.options import MAX_IMAGE_PIXELS_HELP
+from poutine_label.cli.options import reader_options as build_reader_options
 from poutine_label.cli.output import OutputFormat, emit_json_line, emit_plugins, stderr
 from poutine_label.datasets import dump_frames
 from poutine_label.errors import DatasetError
-from poutine_label.plugins import READERS_GROUP, ReaderOptions, open_reader
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
+from poutine_label.plugins import READERS_GROUP, open_reader
 
 app = typer.Typer(help="Dataset reader plugins: list them, dump a dataset's frames.", no_args_is_help=True)
 
@@ -36,15 +38,16 @@ def dump(
         Path | None, typer.Option("--images", help="write every view, decoded at native size, as PNG here")
     ] = None,
     stride_s: Annotated[float, typer.Option("--stride-s", help="annotation frame spacing in seconds")] = 1.0,
+    max_image_pixels: Annotated[str, typer.Option("--max-image-pixels", help=MAX_IMAGE_PIXELS_HELP)] = str(
+        DEFAULT_MAX_IMAGE_PIXELS
+    ),
     reader_opt: Annotated[
         list[str] | None, typer.Option("--reader-opt", help="reader option KEY=VALUE")
     ] = None,
     strict: Annotated[bool, typer.Option("--strict", help="stop at the first bad input")] = False,
 ) -> None:
     """Print one JSON object per annotation frame on stdout (bad input is reported on stderr)."""
-    reader = open_reader(
-        name, root, ReaderOptions(stride_s=stride_s, extra=parse_kv(reader_opt, "--reader-opt"))
-    )
+    reader = open_reader(name, root, build_reader_options(stride_s, reader_opt, max_image_pixels))
     err = stderr()
     issues = 0
     for item in dump_frames(reader, split=split, limit=limit, images_dir=images):

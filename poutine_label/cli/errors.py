@@ -59,6 +59,9 @@ def report_exception(exc: BaseException) -> int:
     """Print the one-line message (and the traceback in debug mode) to stderr; return the exit code."""
     if debug_enabled():
         traceback.print_exception(exc, file=sys.stderr)
+        details = getattr(exc, "details", None)  # a traceback from another process (a feeder worker)
+        if isinstance(details, str):
+            print(details, file=sys.stderr)
     for exc_type, code, label, default_hint in ERROR_TABLE:
         if isinstance(exc, exc_type):
             hint = getattr(exc, "hint", None) or default_hint
@@ -66,6 +69,7 @@ def report_exception(exc: BaseException) -> int:
             print(f"error ({label}): {message}", file=sys.stderr)
             print(f"  next step: {hint}", file=sys.stderr)
             return code
-    print(f"error (unexpected): {type(exc).__name__}: {exc}", file=sys.stderr)
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    print(f"error (unexpected): {type(exc).__name__}: {first}", file=sys.stderr)
     print("  next step: re-run with POUTINE_LABEL_DEBUG=1 for the traceback, and report it", file=sys.stderr)
     return EXIT_ERROR

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from poutine_label.errors import ConfigError
 from poutine_label.images import ImagePolicy, parse_pixels, parse_size
+from poutine_label.plugins import ReaderOptions
 
 
 def parse_kv(items: list[str] | None, option: str) -> dict[str, str]:
@@ -44,4 +45,19 @@ def image_policy_options(current_front_pixels: str, other_max_size: str) -> Imag
     return ImagePolicy(
         pixels_option(current_front_pixels, "--current-front-pixels"),
         size_option(other_max_size, "--other-max-size"),
+    )
+
+
+MAX_IMAGE_PIXELS_HELP = (
+    "refuse (and name) an image over this many pixels instead of decoding it: 50000000 or 8000x6250 "
+    "(a decompression bomb or a wrong header)"
+)
+
+
+def reader_options(stride_s: float, reader_opt: list[str] | None, max_image_pixels: str) -> ReaderOptions:
+    """The :class:`ReaderOptions` of ``--stride-s``, ``--reader-opt`` and ``--max-image-pixels``."""
+    return ReaderOptions(
+        stride_s=stride_s,
+        extra=parse_kv(reader_opt, "--reader-opt"),
+        max_image_pixels=pixels_option(max_image_pixels, "--max-image-pixels"),
     )

@@ -12,17 +12,20 @@ from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, size
 from poutine_label.cli.errors import EXIT_INTERRUPTED
 from poutine_label.cli.options import (
     CURRENT_FRONT_PIXELS_HELP,
+    MAX_IMAGE_PIXELS_HELP,
     OTHER_MAX_SIZE_HELP,
     image_policy_options,
     parse_kv,
 )
+from poutine_label.cli.options import reader_options as build_reader_options
 from poutine_label.cli.output import OutputFormat, emit_json, stderr, stdout, table
 from poutine_label.cli.progress import RunProgress
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
 from poutine_label.pipeline import RunConfig, RunInterrupted, resolve_shard, run
 from poutine_label.pipeline.feeder import annotation_frames
-from poutine_label.plugins import ReaderOptions, SamplingParams, open_reader
+from poutine_label.plugins import SamplingParams, open_reader
 from poutine_label.schemas import answer_token_budget
 
 
@@ -73,6 +76,9 @@ def run_command(
         list[str] | None, typer.Option("--reader-opt", help="reader option KEY=VALUE")
     ] = None,
     stride_s: Annotated[float, typer.Option("--stride-s", help="annotation frame spacing in seconds")] = 1.0,
+    max_image_pixels: Annotated[str, typer.Option("--max-image-pixels", help=MAX_IMAGE_PIXELS_HELP)] = str(
+        DEFAULT_MAX_IMAGE_PIXELS
+    ),
     temperature: Annotated[float, typer.Option("--temperature", min=0.0, help="sampling temperature")] = 0.0,
     top_p: Annotated[float, typer.Option("--top-p", min=0.0, max=1.0)] = 1.0,
     max_tokens: Annotated[
@@ -131,7 +137,7 @@ def run_command(
     Re-running the same command skips what is already stored and resumes the rest.
     """
     image_policy = image_policy_options(current_front_pixels, other_max_size)
-    reader_options = ReaderOptions(stride_s=stride_s, extra=parse_kv(reader_opt, "--reader-opt"))
+    reader_options = build_reader_options(stride_s, reader_opt, max_image_pixels)
     if dry_run:
         _dry_run(
             dataset,
@@ -196,6 +202,13 @@ def run_command(
         except RunInterrupted as stop:
             report, interrupted = stop.report, True
     data = report.to_json()
+    if report.frames_seen == 0 and not interrupted:
+        err.print(
+            f"warning: {dataset} at {root} yielded no frames"
+            + (f" ({report.bad_input} bad input, named below)" if report.bad_input else ""),
+            markup=False,
+            highlight=False,
+        )
     if interrupted:
         err.print(
             "interrupted: finished captions are stored; re-run the same command to resume", markup=False
@@ -209,6 +222,13 @@ def run_command(
     stdout().print(table(f"run {report.run_id}", ["", "value"], rows))
     for issue in report.issues[:20]:
         err.print(f"skipped bad input: {issue}", markup=False, highlight=False)
+    if report.bad_input > 20:
+        err.print(
+            f"... and {report.bad_input - 20} more; all of them: poutine-label inspect sql --store {store} "
+            "\"SELECT source, reason FROM frames WHERE status = 'bad_input'\"",
+            markup=False,
+            highlight=False,
+        )
     if interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
 

@@ -99,6 +99,7 @@ def resolve_dataset(
         root = Path(roots[0])
     run_opts: dict[str, Any] = dict((matching[-1].get("reader_options") or {}) if matching else {})
     run_stride = float(run_opts.pop("stride_s", 1.0) or 1.0)
+    run_opts.pop("max_image_pixels", None)  # a ReaderOptions field, not a reader option
     extra = {k: str(v) for k, v in run_opts.items() if v is not None}
     if reader_opts:  # given options replace the run's (a run's options are all or nothing)
         extra = dict(reader_opts)

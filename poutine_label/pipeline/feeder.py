@@ -20,13 +20,14 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from poutine_label.columns import InvalidValue, validate_job_columns
 from poutine_label.frames import Frame, FrameKey, FrameOrIssue, ReaderIssue
 from poutine_label.identity import caption_id
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import prepare_job
 from poutine_label.pipeline.sharding import Shard, stable_bucket
 from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
-from poutine_label.prompts import load_prompt
+from poutine_label.prompts import UnknownVariantError, load_prompt
 from poutine_label.store.rows import frame_row
 
 NO_FUTURE_REASON = "no ground-truth future trajectory (the annotation prompt needs one)"
@@ -103,7 +104,11 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
         if item.future_xy is None:
             yield ("skipped", _frame_row(item, "skipped", NO_FUTURE_REASON))
             continue
-        template = load_prompt("annotation", item.prompt_variant)
+        try:
+            template = load_prompt("annotation", item.prompt_variant)
+        except UnknownVariantError as exc:  # the frame names a variant: that frame is bad input
+            yield ("issue", _frame_issue(item, f"{exc} ({exc.hint})"))
+            continue
         cid = caption_id(item, template, spec.schema_hash, spec.model, spec.sampling, spec.image_policy)
         base, redo = cid, spec.redo.get(cid, 0)
         if redo:
@@ -115,12 +120,24 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
             continue
         try:
             job = prepare_job(item, cid, spec.image_policy)
-        except (OSError, ValueError) as exc:  # an image that does not decode
-            yield ("issue", ReaderIssue(key, "images", f"image preparation failed: {exc}", key=key))
+            # The columns its caption row will hold, against the store's model: a job that reaches
+            # the engine can be written.
+            validate_job_columns(job.key, job.inputs)
+        except InvalidValue as exc:
+            yield ("issue", _frame_issue(item, str(exc)))
+            continue
+        except Exception as exc:  # a decoder may raise anything on bad bytes: one frame is lost
+            yield ("issue", _frame_issue(item, f"image preparation failed: {type(exc).__name__}: {exc}"))
             continue
         if redo:
             job.redo, job.base_caption_id = redo, base
         yield ("job", job, _frame_row(item, "queued", None))
+
+
+def _frame_issue(frame: Frame, reason: str) -> ReaderIssue:
+    file, record = frame.where()
+    key = str(frame.key)
+    return ReaderIssue(file, record, reason, key=key, scenario_id=frame.key.scenario_id)
 
 
 def _issue_owner(issue: ReaderIssue) -> str | None:

@@ -42,7 +42,7 @@ from typing import Any
 from poutine_label import __version__
 from poutine_label.answers import REASON_ENGINE, RetryPolicy, answer_requests
 from poutine_label.audit.flags import check_rows, prepare_redo
-from poutine_label.errors import DatasetError, EngineError
+from poutine_label.errors import DatasetError, EngineError, PoutineError
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.feeder import NO_FUTURE_REASON, Feeder, FeedSpec
@@ -101,7 +101,11 @@ class RunConfig:
             "limit": self.limit,
             "strict": self.strict,
             "engine_options": {k: str(v) for k, v in self.engine_options.items()},
-            "reader_options": {"stride_s": self.reader_options.stride_s, **self.reader_options.extra},
+            "reader_options": {
+                "stride_s": self.reader_options.stride_s,
+                "max_image_pixels": self.reader_options.max_image_pixels,
+                **self.reader_options.extra,
+            },
             "sampling": self.sampling.to_json(),
             "retry": self.retry.to_json(),
             "image_policy": self.image_policy.to_json(),
@@ -322,7 +326,7 @@ class CaptionRun:
                             )
                         writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
                     elif kind == "crash":
-                        raise RuntimeError(f"a feeder worker failed:\n{event[2]}")
+                        raise FeederError(event[1], event[2])
                     elif kind == "skipped":
                         self.report.frames_seen += 1
                         self.report.skipped += 1
@@ -365,6 +369,19 @@ class CaptionRun:
         if self.report.status == "interrupted":
             raise RunInterrupted(self.report)
         return self.report
+
+
+class FeederError(PoutineError):
+    """A feeder worker died: one line for the user, the worker's traceback for ``POUTINE_LABEL_DEBUG``."""
+
+    def __init__(self, worker: int, text: str) -> None:
+        last = next((line for line in reversed(text.strip().splitlines()) if line.strip()), "no message")
+        super().__init__(
+            f"feeder worker {worker} failed: {last.strip()}",
+            hint="re-run with POUTINE_LABEL_DEBUG=1 for the worker's traceback, and report it; "
+            "a re-run resumes",
+        )
+        self.details = text
 
 
 class RunInterrupted(KeyboardInterrupt):

@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Literal
 
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
-from poutine_label.images import ImagePolicy
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
 
 READERS_GROUP = "poutine_label.readers"
 ENGINES_GROUP = "poutine_label.engines"
@@ -51,6 +51,8 @@ class ReaderOptions:
     cache_dir: Path | None = None
     extra: dict[str, str] = field(default_factory=dict)
     purpose: FramePurpose = "annotation"
+    # images over this many pixels are refused, not decoded (``--max-image-pixels``)
+    max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
 
 class Reader(ABC):
@@ -78,6 +80,8 @@ class Reader(ABC):
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
         self.options = options or ReaderOptions()
+        # The limit is process-wide, like Pillow's own: the decoders of this reader's images see it.
+        set_pixel_limit(self.options.max_image_pixels)
 
     @abstractmethod
     def splits(self) -> list[str]:

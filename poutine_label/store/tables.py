@@ -15,43 +15,25 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from poutine_label.columns import (
+    ImageColumns,
+    InputColumns,
+    KeyColumns,
+    PreferenceColumns,
+    arrow_fields,
+    arrow_type,
+)
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
 
+# The frame's columns come from the validation models (``poutine_label.columns``): a frame that
+# passed validation converts to them.
 XY = pa.list_(pa.list_(pa.float64(), 2))
-IMAGE = pa.struct(
-    [
-        ("camera", pa.string()),
-        ("t_s", pa.float64()),
-        ("ref", pa.string()),
-        ("native_width", pa.int32()),
-        ("native_height", pa.int32()),
-        ("width", pa.int32()),
-        ("height", pa.int32()),
-        ("tokens", pa.int32()),
-    ]
-)
-PREFERENCE = pa.struct([("score", pa.float64()), ("trajectory", XY)])
+IMAGE = arrow_type(ImageColumns)
+PREFERENCE = arrow_type(PreferenceColumns)
 TIMESTAMP = pa.timestamp("us", tz="UTC")
 
-KEY_FIELDS = [
-    ("frame_key", pa.string()),
-    ("dataset", pa.string()),
-    ("split", pa.string()),
-    ("scenario_id", pa.string()),
-    ("frame_index", pa.int32()),
-]
-INPUT_FIELDS = [
-    ("intent", pa.string()),
-    ("speed_mps", pa.float64()),
-    ("accel_mps2", pa.float64()),
-    ("category", pa.string()),
-    ("past", XY),
-    ("future", XY),
-    ("preference", pa.list_(PREFERENCE)),
-    ("front_camera", pa.string()),
-    ("images", pa.list_(IMAGE)),
-    ("calibrations_json", pa.string()),
-]
+KEY_FIELDS = arrow_fields(KeyColumns)
+INPUT_FIELDS = arrow_fields(InputColumns)
 PROVENANCE_FIELDS = [
     ("model", pa.string()),
     ("model_revision", pa.string()),

@@ -21,8 +21,11 @@ A frame record::
      "calibrations": {"FRONT": {"model": "pinhole", "extrinsic": [[...]], "intrinsic": [[...]],
                                 "width": 1920, "height": 1080}}}        # optional
 
-Records are yielded in file order. A line that is not valid JSON, or a record with a missing image
-or a malformed field, is reported as a :class:`ReaderIssue` naming the file, line and reason.
+Records are yielded in file order. Every record is checked against :class:`FrameRecord` (exact
+types, ranges, finiteness; ``poutine_label.columns``) and its images' headers against the pixel
+limit before it becomes a frame. A line that is not UTF-8 or not JSON, a record with a missing
+image or a malformed field, and an empty file are each reported as a :class:`ReaderIssue` naming
+the file, line and reason; the other lines are read as usual.
 """
 
 from __future__ import annotations
@@ -30,10 +33,24 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from poutine_label.columns import (
+    Accel,
+    Index,
+    Intent,
+    KeyPart,
+    Matrix,
+    Pixels,
+    Point,
+    Score,
+    Seconds,
+    Speed,
+    Text,
+    describe,
+)
 from poutine_label.frames import (
     CameraCalibration,
     Frame,
@@ -44,11 +61,57 @@ from poutine_label.frames import (
     View,
 )
 from poutine_label.geometry import camera_from_json
-from poutine_label.images import FileImage
+from poutine_label.images import FileImage, open_image
 from poutine_label.plugins import Reader
 
 FRAMES_FILE = "frames.jsonl"
 META_FILE = "dataset.json"
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ViewRecord(_Record):
+    camera: Text
+    t_s: Seconds
+    path: Annotated[str, Field(strict=True, min_length=1, max_length=4096)]
+    width: Pixels | None = None
+    height: Pixels | None = None
+
+
+class PreferenceRecord(_Record):
+    score: Score
+    trajectory: Annotated[list[Point], Field(min_length=1, max_length=1_000)]
+
+
+class CalibrationRecord(_Record):
+    model_config = ConfigDict(extra="allow", frozen=True)  # model-specific fields travel along
+
+    model: Text
+    width: Pixels
+    height: Pixels
+    extrinsic: Matrix
+    intrinsic: Matrix
+
+
+class FrameRecord(_Record):
+    """One line of ``frames.jsonl`` (see the module docstring); unknown fields are an error."""
+
+    split: KeyPart
+    scenario_id: KeyPart
+    frame_index: Index
+    intent: Intent = "UNKNOWN"
+    speed_mps: Speed
+    accel_mps2: Accel | None = None
+    category: Text | None = None
+    past: Annotated[list[Point], Field(min_length=16, max_length=16)]
+    future: Annotated[list[Point], Field(min_length=20, max_length=20)] | None = None
+    preference: list[PreferenceRecord] = []
+    front_camera: KeyPart | None = None
+    prompt_variant: KeyPart | None = None
+    views: Annotated[list[ViewRecord], Field(min_length=1, max_length=64)]
+    calibrations: dict[KeyPart, CalibrationRecord] = {}
 
 
 class FramesJsonlReader(Reader):
@@ -66,32 +129,36 @@ class FramesJsonlReader(Reader):
         self.frames_path = self.root / FRAMES_FILE
 
     def _records(self) -> Iterator[tuple[int, dict[str, Any] | ReaderIssue]]:
+        file = str(self.frames_path)
         if not self.frames_path.is_file():
-            yield (
-                0,
-                ReaderIssue(
-                    str(self.frames_path), "", "file not found (frames-jsonl needs ROOT/frames.jsonl)"
-                ),
-            )
+            yield 0, ReaderIssue(file, "", "file not found (frames-jsonl needs ROOT/frames.jsonl)")
             return
-        with self.frames_path.open(encoding="utf-8") as fh:
-            for lineno, line in enumerate(fh, start=1):
-                if not line.strip():
-                    continue
+        records = 0
+        with self.frames_path.open("rb") as fh:  # bytes: one undecodable line costs that line only
+            for lineno, raw in enumerate(fh, start=1):
+                where = f"line {lineno}"
                 try:
-                    record = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    yield lineno, ReaderIssue(str(self.frames_path), f"line {lineno}", f"invalid JSON: {exc}")
-                    continue
-                if not isinstance(record, dict):
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError as exc:
                     yield (
                         lineno,
-                        ReaderIssue(
-                            str(self.frames_path), f"line {lineno}", "a record must be a JSON object"
-                        ),
+                        ReaderIssue(file, where, f"not UTF-8 text ({exc.reason} at byte {exc.start})"),
                     )
                     continue
+                if not line.strip():
+                    continue
+                records += 1
+                try:
+                    record = json.loads(line)
+                except (json.JSONDecodeError, RecursionError) as exc:
+                    yield lineno, ReaderIssue(file, where, f"invalid JSON: {exc}")
+                    continue
+                if not isinstance(record, dict):
+                    yield lineno, ReaderIssue(file, where, "a record must be a JSON object")
+                    continue
                 yield lineno, record
+        if records == 0:
+            yield 0, ReaderIssue(file, "", "the file holds no records: nothing to caption")
 
     def splits(self) -> list[str]:
         found: dict[str, None] = {}
@@ -116,57 +183,63 @@ class FramesJsonlReader(Reader):
                 continue
             if split is not None and rec.get("split") != split:
                 continue
-            if scenario_filter is not None and not scenario_filter(str(rec.get("scenario_id"))):
+            if scenario_filter is not None and not scenario_filter(_scenario_name(rec)):
                 continue
             try:
-                yield self._frame(rec)
+                yield self._frame(FrameRecord.model_validate(rec), lineno)
+            except ValidationError as exc:
+                yield self._issue(rec, lineno, describe(exc))
             except (KeyError, TypeError, ValueError, OSError) as exc:
                 reason = f"missing field {exc}" if isinstance(exc, KeyError) else str(exc)
-                scenario = rec.get("scenario_id")
-                yield ReaderIssue(
-                    str(self.frames_path),
-                    f"line {lineno}",
-                    reason,
-                    key=_key_hint(self.dataset, rec),
-                    scenario_id=None if scenario is None else str(scenario),
-                )
+                yield self._issue(rec, lineno, reason)
 
-    def _frame(self, rec: dict[str, Any]) -> Frame:
-        key = FrameKey(self.dataset, str(rec["split"]), str(rec["scenario_id"]), int(rec["frame_index"]))
-        views = tuple(self._view(v) for v in rec["views"])
-        calibrations = {
-            name: CameraCalibration(name, int(cal["width"]), int(cal["height"]), camera_from_json(cal))
-            for name, cal in (rec.get("calibrations") or {}).items()
-        }
-        preference = tuple(
-            RatedTrajectory(float(p["score"]), p["trajectory"]) for p in rec.get("preference") or ()
+    def _issue(self, rec: dict[str, Any], lineno: int, reason: str) -> ReaderIssue:
+        return ReaderIssue(
+            str(self.frames_path),
+            f"line {lineno}",
+            reason,
+            key=_key_hint(self.dataset, rec),
+            # the name the scenario filter saw, so that the worker that owns it reports it
+            scenario_id=_scenario_name(rec),
         )
-        accel = rec.get("accel_mps2")
+
+    def _frame(self, rec: FrameRecord, lineno: int) -> Frame:
+        key = FrameKey(self.dataset, rec.split, rec.scenario_id, rec.frame_index)
+        views = tuple(self._view(v) for v in rec.views)
+        calibrations = {
+            name: CameraCalibration(name, cal.width, cal.height, camera_from_json(cal.model_dump()))
+            for name, cal in rec.calibrations.items()
+        }
+        preference = tuple(RatedTrajectory(p.score, list(p.trajectory)) for p in rec.preference)
         return Frame(
             key=key,
             views=views,
-            past_xy=rec["past"],
-            future_xy=rec.get("future"),
-            intent=str(rec.get("intent", "UNKNOWN")),
-            speed_mps=float(rec["speed_mps"]),
-            accel_mps2=None if accel is None else float(accel),
-            front_camera=str(rec.get("front_camera") or self.meta.get("front_camera", "FRONT")),
-            prompt_variant=str(rec.get("prompt_variant") or self.meta.get("prompt_variant", "default")),
-            category=rec.get("category"),
+            past_xy=list(rec.past),
+            future_xy=None if rec.future is None else list(rec.future),
+            intent=rec.intent,
+            speed_mps=rec.speed_mps,
+            accel_mps2=rec.accel_mps2,
+            front_camera=rec.front_camera or str(self.meta.get("front_camera", "FRONT")),
+            prompt_variant=rec.prompt_variant or str(self.meta.get("prompt_variant", "default")),
+            category=rec.category,
             preference=preference,
             calibrations=calibrations,
+            origin=(str(self.frames_path), f"line {lineno}"),
         )
 
-    def _view(self, spec: dict[str, Any]) -> View:
-        source = self.resolve_image(str(spec["path"]))
-        if "width" in spec and "height" in spec:
-            width, height = int(spec["width"]), int(spec["height"])
-        else:
-            with Image.open(source.path) as img:  # reads the header only
-                width, height = img.size
-        return View(
-            camera=str(spec["camera"]), t_s=float(spec["t_s"]), width=width, height=height, source=source
-        )
+    def _view(self, spec: ViewRecord) -> View:
+        source = self.resolve_image(spec.path)
+        # The header is read even when the record gives a size: a declared size must not let an
+        # oversized image reach the decoder, and a wrong one would mis-size the prompt.
+        with open_image(source.path) as img:
+            width, height = img.size
+        if (spec.width is not None and spec.width != width) or (
+            spec.height is not None and spec.height != height
+        ):
+            raise ValueError(
+                f"image {spec.path!r} is {width} x {height} px, the record says {spec.width} x {spec.height}"
+            )
+        return View(camera=spec.camera, t_s=spec.t_s, width=width, height=height, source=source)
 
     def resolve_image(self, ref: str) -> FileImage:
         path = (self.root / ref).resolve()
@@ -177,8 +250,13 @@ class FramesJsonlReader(Reader):
         return FileImage(path, ref)
 
 
+def _scenario_name(rec: dict[str, Any]) -> str:
+    return str(rec.get("scenario_id"))
+
+
 def _key_hint(dataset: str, rec: dict[str, Any]) -> str | None:
+    """The record's frame key when its key fields are well-formed (exactly: no coercion)."""
     try:
-        return str(FrameKey(dataset, str(rec["split"]), str(rec["scenario_id"]), int(rec["frame_index"])))
+        return str(FrameKey(dataset, rec["split"], rec["scenario_id"], rec["frame_index"]))
     except (KeyError, TypeError, ValueError):
         return None

@@ -218,19 +218,28 @@ class CovlaReader(Reader):
                     exc.file, f"frame {exc.frame}", f"{exc.reason}: frame {p.t} is skipped", key=key
                 )
                 continue
-            yield Frame(
-                key=FrameKey(DATASET, SPLIT, scene.scenario_id, p.t),
-                views=views,
-                past_xy=p.past,
-                future_xy=p.future,
-                intent=p.intent,
-                speed_mps=p.speed,
-                accel_mps2=p.accel,
-                front_camera=FRONT,
-                prompt_variant=PROMPT_VARIANT,
-                calibrations={FRONT: p.calibration} if p.calibration is not None else {},
-                extras={"covla_caption": p.caption} if p.caption is not None else {},
-            )
+            key = FrameKey(DATASET, SPLIT, scene.scenario_id, p.t)
+            try:
+                frame = Frame(
+                    key=key,
+                    views=views,
+                    past_xy=p.past,
+                    future_xy=p.future,
+                    intent=p.intent,
+                    speed_mps=p.speed,
+                    accel_mps2=p.accel,
+                    front_camera=FRONT,
+                    prompt_variant=PROMPT_VARIANT,
+                    calibrations={FRONT: p.calibration} if p.calibration is not None else {},
+                    extras={"covla_caption": p.caption} if p.caption is not None else {},
+                    origin=(str(scene.states), f"frame {p.t}"),
+                )
+            except ValueError as exc:  # a value the store cannot hold (NaN speed, ...)
+                yield ReaderIssue(
+                    str(scene.states), f"frame {p.t}", f"{exc}: frame {p.t} is skipped", key=str(key)
+                )
+                continue
+            yield frame
 
     def _load(self, layout: Layout, scene: Scene) -> Generator[ReaderIssue, None, _Loaded | None]:
         """The clip's records and sizes after the file-level checks; ``None`` when the clip is skipped."""

@@ -18,7 +18,6 @@ error (a truncated MP4 whose index is at the front), or frame timestamps that sk
 
 from __future__ import annotations
 
-import io
 import re
 import tarfile
 import time
@@ -30,7 +29,7 @@ from pathlib import Path
 import av
 from PIL import Image
 
-from poutine_label.images import Resize, apply_resize
+from poutine_label.images import Resize, apply_resize, open_image
 
 Wants = Mapping[int, Collection[Resize | None]]
 Kept = dict[int, dict[Resize | None, Image.Image]]
@@ -155,10 +154,10 @@ def read_archive(path: Path, wants: Wants) -> tuple[Kept, int]:
                 handle = archive.extractfile(member)
                 if handle is None:
                     continue
-                with Image.open(io.BytesIO(handle.read())) as img:
+                with open_image(handle.read()) as img:
                     img.load()
                     kept[index] = {r: apply_resize(img, r) for r in roles}
-    except (tarfile.TarError, EOFError, zlib.error, OSError) as exc:
+    except (tarfile.TarError, EOFError, zlib.error, OSError, ValueError) as exc:
         raise MediaError(last, f"cannot read the image archive ({exc})") from exc
     return kept, count
 

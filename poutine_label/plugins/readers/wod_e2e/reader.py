@@ -429,6 +429,7 @@ class WodE2EReader(Reader):
             preference=preference,
             calibrations=calibrations,
             extras=extras,
+            origin=_where(entry),
         )
 
     # ---------------------------------------------------------------- refs

@@ -15,17 +15,16 @@ Two depths of parsing:
 
 from __future__ import annotations
 
-import io
 import os
 import struct
 from dataclasses import dataclass, field
 
 import numpy as np
 from google.protobuf.message import DecodeError
-from PIL import Image
 
 from poutine_label.frames import CameraCalibration
 from poutine_label.geometry import WaymoCamera
+from poutine_label.images import open_image
 from poutine_label.plugins.readers.wod_e2e import proto
 from poutine_label.plugins.readers.wod_e2e.tfrecord import RecordError, RecordHeader, pread_exact, read_data
 
@@ -242,9 +241,9 @@ class ParsedRecord:
             size = jpeg_size(data)
             if size is None:  # not a baseline/progressive JPEG header we can read: ask Pillow
                 try:
-                    with Image.open(io.BytesIO(data)) as img:
+                    with open_image(data) as img:
                         size = img.size
-                except OSError as exc:
+                except (OSError, ValueError) as exc:
                     raise ValueError(f"{camera} image is not a readable JPEG ({exc})") from None
             self._sizes[camera] = size
         return self._sizes[camera]

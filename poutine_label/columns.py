@@ -1,0 +1,260 @@
+"""The values a frame puts in the store, as Pydantic models from which the store's Arrow schema derives.
+
+One model, two uses:
+
+* :func:`validate_frame` (called by every :class:`~poutine_label.frames.Frame` on construction,
+  so by every reader) and :func:`validate_job_columns` (called by the feeder once the images are
+  prepared) check a frame *completely* before it reaches an engine: exact types (``1.7``, ``True``
+  or ``"7"`` are not a frame index), ranges (a frame index fits the store's int32 column, a
+  speed is at most :data:`MAX_SPEED_MPS`), finiteness (no NaN or infinity anywhere), text that is
+  valid Unicode, image sizes within the pixel limit;
+* ``poutine_label.store.tables`` builds the key and input columns of its Arrow schemas from the
+  same models (:func:`arrow_fields`), so a value that passed validation converts to its column:
+  nothing can fail later at a flush, after the GPU time was spent.
+
+The limits are physical, generous and documented (README, "Bad input"): a value beyond them is a
+corrupt record, not a fast car.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, get_args, get_origin
+
+import numpy as np
+import pyarrow as pa
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+
+if TYPE_CHECKING:
+    from poutine_label.frames import Frame
+
+INT32_MAX = 2**31 - 1
+MAX_COORDINATE_M = 1_000.0  # a 5 s future at 200 m/s
+MAX_SPEED_MPS = 100.0  # 360 km/h
+MAX_ACCEL_MPS2 = 100.0
+MAX_WINDOW_S = 60.0  # image times relative to the frame
+MAX_SIDE_PX = 65_535
+MAX_TEXT_CHARS = 10_000
+KEY_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+INTENTS = ("UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT")
+
+
+class Arrow:
+    """Annotation metadata: the Arrow type of a scalar column."""
+
+    def __init__(self, type_: pa.DataType) -> None:
+        self.type = type_
+
+
+def _unicode(value: str) -> str:
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("text holds a lone surrogate (not valid Unicode)") from None
+    return value
+
+
+Text = Annotated[
+    str, Field(strict=True, max_length=MAX_TEXT_CHARS), AfterValidator(_unicode), Arrow(pa.string())
+]
+LongText = Annotated[str, Field(strict=True), AfterValidator(_unicode), Arrow(pa.string())]
+KeyPart = Annotated[str, Field(strict=True, pattern=KEY_PATTERN, max_length=200), Arrow(pa.string())]
+Index = Annotated[int, Field(strict=True, ge=0, le=INT32_MAX), Arrow(pa.int32())]
+Pixels = Annotated[int, Field(strict=True, ge=1, le=MAX_SIDE_PX), Arrow(pa.int32())]
+Count = Annotated[int, Field(strict=True, ge=0, le=INT32_MAX), Arrow(pa.int32())]
+
+
+def _finite(low: float, high: float) -> Any:
+    return Annotated[float, Field(strict=True, allow_inf_nan=False, ge=low, le=high), Arrow(pa.float64())]
+
+
+Metres = _finite(-MAX_COORDINATE_M, MAX_COORDINATE_M)
+Speed = _finite(-MAX_SPEED_MPS, MAX_SPEED_MPS)
+Accel = _finite(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
+Seconds = _finite(-MAX_WINDOW_S, MAX_WINDOW_S)
+Score = _finite(0.0, 10.0)
+Number = Annotated[float, Field(strict=True, allow_inf_nan=False), Arrow(pa.float64())]
+# An [x, y] point: Arrow's fixed-size list of two float64.
+Point = Annotated[tuple[Metres, Metres], Arrow(pa.list_(pa.float64(), 2))]
+Trajectory = Annotated[list[Point], Field(min_length=1, max_length=1_000)]
+Intent = Annotated[Literal["UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT"], Arrow(pa.string())]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---------------------------------------------------------------------------------- the store's columns
+class KeyColumns(_Strict):
+    frame_key: Text
+    dataset: KeyPart
+    split: KeyPart
+    scenario_id: KeyPart
+    frame_index: Index
+
+
+class PreferenceColumns(_Strict):
+    score: Score
+    trajectory: Trajectory
+
+
+class ImageColumns(_Strict):
+    camera: Text
+    t_s: Seconds
+    ref: LongText
+    native_width: Pixels
+    native_height: Pixels
+    width: Pixels
+    height: Pixels
+    tokens: Count
+
+
+class FrameValues(_Strict):
+    """The inputs a frame has before its images are prepared (checked at construction)."""
+
+    intent: Intent
+    speed_mps: Speed
+    accel_mps2: Accel | None
+    category: Text | None
+    past: Annotated[list[Point], Field(min_length=16, max_length=16)]
+    future: Annotated[list[Point], Field(min_length=20, max_length=20)] | None
+    preference: list[PreferenceColumns]
+    front_camera: Text
+
+
+class InputColumns(FrameValues):
+    """The prompt inputs a caption row stores (``FrameValues`` plus the prepared images)."""
+
+    images: Annotated[list[ImageColumns], Field(min_length=1)]
+    calibrations_json: LongText
+
+
+# ---------------------------------------------------------------------------------- frame-only checks
+Matrix = list[Number] | list[list[Number]]
+
+
+class ViewValues(_Strict):
+    camera: Text
+    t_s: Seconds
+    width: Pixels
+    height: Pixels
+
+
+class CalibrationValues(_Strict):
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    camera: Text
+    width: Pixels
+    height: Pixels
+    model: Text
+    extrinsic: Matrix
+    intrinsic: Matrix
+
+
+# ---------------------------------------------------------------------------------- validation
+class InvalidValue(ValueError):
+    """A value that cannot be stored or shown to a model; the message names the field and the reason."""
+
+
+def describe(exc: ValidationError, limit: int = 3) -> str:
+    """One line from a Pydantic error: ``field.path: reason (got value)`` for the first few errors."""
+    parts = []
+    errors = exc.errors(include_url=False)
+    for err in errors[:limit]:
+        loc = ".".join(str(p) for p in err["loc"]) or "record"
+        got = repr(err.get("input"))
+        if len(got) > 60:
+            got = got[:57] + "..."
+        parts.append(f"{loc}: {err['msg']} (got {got})")
+    more = f" (+{len(errors) - limit} more)" if len(errors) > limit else ""
+    return "; ".join(parts) + more
+
+
+def _check(model: type[BaseModel], data: Mapping[str, Any], what: str) -> None:
+    try:
+        model.model_validate(data)
+    except ValidationError as exc:
+        raise InvalidValue(f"{what}: {describe(exc)}") from None
+
+
+def check_pixels(width: int, height: int, limit: int, what: str = "image") -> None:
+    """Refuse an image over ``limit`` pixels (a decompression bomb, or a wrong header)."""
+    if width * height > limit:
+        raise InvalidValue(
+            f"{what} is {width} x {height} px = {width * height:,} px, over the limit of {limit:,} px "
+            "(--max-image-pixels)"
+        )
+
+
+def _number(value: Any) -> Any:
+    """A NumPy or Python number as a float; anything else unchanged (validation then names it)."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return float(value)
+    return value
+
+
+def validate_frame(frame: Frame, pixel_limit: int | None = None) -> None:
+    """Raise :class:`InvalidValue` unless every value of ``frame`` fits the store and the prompt."""
+    from poutine_label.frames import frame_inputs
+    from poutine_label.images import pixel_limit as current_limit
+
+    inputs = frame_inputs(frame)
+    # frame_inputs() converts numbers with float(); check what the reader actually gave.
+    inputs["speed_mps"] = _number(frame.speed_mps)
+    inputs["accel_mps2"] = None if frame.accel_mps2 is None else _number(frame.accel_mps2)
+    key = frame.key
+    _check(
+        KeyColumns,
+        {"frame_key": str(key), **{k: inputs[k] for k in KeyColumns.model_fields if k != "frame_key"}},
+        "key",
+    )
+    _check(FrameValues, {k: inputs[k] for k in FrameValues.model_fields}, "values")
+    limit = current_limit() if pixel_limit is None else pixel_limit
+    for view in frame.views:
+        _check(
+            ViewValues,
+            {"camera": view.camera, "t_s": view.t_s, "width": view.width, "height": view.height},
+            "view",
+        )
+        check_pixels(view.width, view.height, limit, f"view {view.camera} t={view.t_s:+.1f} s")
+    for name, cal in frame.calibrations.items():
+        _check(CalibrationValues, cal.to_json(), f"calibration {name}")
+
+
+def validate_job_columns(key: Mapping[str, Any], inputs: Mapping[str, Any]) -> None:
+    """The columns a caption row will hold for a prepared frame (see ``pipeline.jobs``)."""
+    _check(KeyColumns, key, "key")
+    _check(InputColumns, inputs, "inputs")
+
+
+# ---------------------------------------------------------------------------------- Arrow
+def arrow_type(annotation: Any) -> pa.DataType:
+    """The Arrow type of a field annotation: ``Arrow`` metadata, lists, optionals, nested models."""
+    if get_origin(annotation) is Annotated:
+        base, *meta = get_args(annotation)
+        for m in meta:
+            if isinstance(m, Arrow):
+                return m.type
+        return arrow_type(base)
+    origin = get_origin(annotation)
+    if origin in (Union, types.UnionType):
+        options = [a for a in get_args(annotation) if a is not type(None)]
+        if len(options) != 1:
+            raise TypeError(f"no single Arrow type for {annotation!r}")
+        return arrow_type(options[0])
+    if origin is list:
+        (item,) = get_args(annotation)
+        return pa.list_(arrow_type(item))
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return pa.struct(arrow_fields(annotation))
+    raise TypeError(f"no Arrow type for {annotation!r}")
+
+
+def arrow_fields(model: type[BaseModel]) -> list[tuple[str, pa.DataType]]:
+    """``(name, type)`` of a model's fields, in declaration order."""
+    hints = typing.get_type_hints(model, include_extras=True)
+    return [(name, arrow_type(hints[name])) for name in model.model_fields]
