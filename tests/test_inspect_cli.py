@@ -6,8 +6,12 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import tempfile
 from html.parser import HTMLParser
+from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from poutine_label.audit.rules import RULES
@@ -152,12 +156,71 @@ def test_sql_reads_the_views(runner, store):
         "SHOW TABLES",
         "SUMMARIZE frames",
         "EXPLAIN SELECT * FROM captions",
+        "EXPLAIN ANALYZE SELECT count(*) FROM captions",
+        "EXPLAIN (FORMAT json) SELECT 1",
+        "-- a comment first\nEXPLAIN ANALYZE (SELECT 1)",
+        "EXPLAIN PIVOT captions ON speed USING count(*)",
+        "PIVOT captions ON speed IN ('keep') USING count(*)",
+        "UNPIVOT (SELECT 1 AS a, 2 AS b) ON a, b INTO NAME k VALUE v",
+        "WITH p AS (PIVOT captions ON command USING count(*)) SELECT * FROM p",
+        "DESCRIBE PIVOT captions ON speed USING count(*)",
         "SELECT run_id FROM runs",
     ):
         result = invoke(runner, "sql", query, "--store", store)
         assert result.exit_code == 0, (query, result.output)
     table = invoke(runner, "sql", "SELECT count(*) AS n FROM captions", "--store", store)
     assert "6" in table.stdout
+
+
+def test_sql_runs_a_pivot_without_an_in_list(runner, store):
+    """DuckDB types it MULTI (it makes an enum of the values first); it is a query all the same."""
+    by_speed = json.loads(
+        invoke(
+            runner,
+            "sql",
+            "SELECT speed, count(*) AS n FROM captions GROUP BY 1",
+            "--store",
+            store,
+            "--format",
+            "json",
+        ).stdout
+    )
+    result = invoke(
+        runner,
+        "sql",
+        "PIVOT (SELECT speed FROM captions) ON speed USING count(*)",
+        "--store",
+        store,
+        "--format",
+        "json",
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == [{row["speed"]: row["n"] for row in by_speed}]
+
+
+def test_sql_takes_a_query_that_starts_with_a_comment(runner, store):
+    query = "-- count\nSELECT count(*) AS n FROM captions"
+    for args in (
+        ["--store", store, query, "--format", "json"],
+        [query, "--store", store, "--format", "json"],
+        ["--store", store, "--format", "json", "--", query],
+    ):
+        result = invoke(runner, "sql", *args)
+        assert result.exit_code == 0, (args, result.output)
+        assert json.loads(result.stdout) == [{"n": 6}]
+    result = runner.invoke(
+        app, ["inspect", "sql", "--store", str(store), "--format", "json", "-"], input=query
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == [{"n": 6}]
+
+
+def test_sql_interrupts_a_query_past_its_timeout(runner, store):
+    query = "SELECT sum(a.range * b.range) FROM range(1000000000) a, range(1000000000) b"
+    result = invoke(runner, "sql", query, "--store", store, "--timeout", "0.5")
+    assert result.exit_code == 1, result.output
+    assert result.stderr.startswith("error (error): query exceeded --timeout 0.5 s\n")
+    assert "next step: " in result.stderr and "Traceback" not in result.output
 
 
 @pytest.mark.parametrize(
@@ -178,25 +241,118 @@ def test_sql_reads_the_views(runner, store):
         "UPDATE captions SET speed = 'keep'",
         "SELECT 1; DROP VIEW flags",
         "EXPLAIN ANALYZE CREATE TABLE t AS SELECT 1",
+        # the allow-list does not tell reading from writing: only the statement check stops these
+        "COPY (SELECT 1 AS a) TO '{part}' (USE_TMP_FILE false)",
+        "COPY (PIVOT captions ON speed) TO '{part}' (USE_TMP_FILE false)",
+        "-- a comment\nCOPY (SELECT 1 AS a) TO '{part}' (USE_TMP_FILE false)",
+        "EXPLAIN ANALYZE COPY (SELECT 1 AS a) TO '{part}' (USE_TMP_FILE false)",
+        "EXPLAIN (FORMAT json) COPY (SELECT 1) TO '{out}'",
+        "EXPLAIN ANALYZE CREATE TABLE t AS PIVOT captions ON speed",
+        "CREATE TABLE t AS PIVOT captions ON speed",
+        "WITH p AS (PIVOT captions ON speed) INSERT INTO t FROM p",
+        "PIVOT captions ON speed; DROP VIEW flags",
+        "SET enable_external_access = true",
+        "RESET lock_configuration",
+        "DETACH memory",
+        "CHECKPOINT",
+        "VACUUM",
+        "UPDATE EXTENSIONS",
+        "PRAGMA version",
     ],
 )
 def test_sql_refuses_writes_with_a_clear_error_and_writes_nothing(runner, store, tmp_path, query):
     out = tmp_path / "written.out"
-    before = sorted(p.relative_to(store) for p in store.rglob("*"))
-    result = invoke(runner, "sql", query.format(out=out, dir=tmp_path / "export"), "--store", store)
+    part = CaptionStore.open(store).parts("captions")[0].resolve()
+    before = {p.relative_to(store): p.read_bytes() for p in store.rglob("*") if p.is_file()}
+    query = query.format(out=out, dir=tmp_path / "export", part=part)
+    result = invoke(runner, "sql", query, "--store", store)
     assert result.exit_code == 1, result.output
     assert result.stderr.startswith("error (error): ") and "next step:" in result.stderr
     assert "Traceback" not in result.output
     assert not out.exists() and not (tmp_path / "export").exists()
-    assert sorted(p.relative_to(store) for p in store.rglob("*")) == before
+    assert {p.relative_to(store): p.read_bytes() for p in store.rglob("*") if p.is_file()} == before
     assert CaptionStore.open(store).connect().execute("SELECT count(*) FROM flags").fetchone()[0] == 10
 
 
-def test_sql_cannot_read_files_outside_the_store(runner, store, tmp_path):
-    secret = tmp_path / "secret.csv"
-    secret.write_text("a\n1\n")
-    result = invoke(runner, "sql", f"SELECT * FROM read_csv('{secret}')", "--store", store)
-    assert result.exit_code == 1 and "disabled by configuration" in result.stderr
+SECRET = "s3cr3t-value"
+
+
+@pytest.fixture
+def secrets_around(store, tmp_path, monkeypatch):
+    """The same secret in files outside the store: the working directory's ``.tmp/`` (DuckDB's
+    default temp directory), the system temp directory, next to the store, and behind links in it."""
+    cwd = tmp_path / "cwd"
+    (cwd / ".tmp").mkdir(parents=True)
+    monkeypatch.chdir(cwd)
+    (cwd / ".tmp" / "secret.txt").write_text(SECRET)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "secret.txt").write_text(SECRET)
+    (outside / "secret.csv").write_text(f"a\n{SECRET}\n")
+    (outside / "secret.json").write_text(json.dumps({"run_id": SECRET}))
+    pq.write_table(pa.table({"a": [SECRET]}), outside / "secret.parquet")
+    system_tmp = Path(tempfile.mkdtemp(prefix="poutine-test-secret-"))
+    (system_tmp / "secret.txt").write_text(SECRET)
+    (store / "link.txt").symlink_to(outside / "secret.txt")
+    (store / "runs" / "linked.json").symlink_to(outside / "secret.json")
+    (store / "links").symlink_to(outside, target_is_directory=True)
+    yield {"store": store, "outside": outside, "system_tmp": system_tmp}
+    shutil.rmtree(system_tmp)
+
+
+@pytest.mark.parametrize(
+    "query",
+    [
+        "SELECT * FROM read_text('.tmp/secret.txt')",
+        "SELECT * FROM glob('.tmp/*')",
+        "SELECT * FROM read_text('.tmp/*')",
+        "SELECT * FROM read_text('{system_tmp}/secret.txt')",
+        "SELECT * FROM glob('{system_tmp}/*')",
+        "SELECT * FROM read_text('{outside}/secret.txt')",
+        "SELECT * FROM read_blob('{outside}/secret.txt')",
+        "SELECT * FROM read_csv('{outside}/secret.csv')",
+        "SELECT * FROM '{outside}/secret.csv'",
+        "SELECT * FROM read_json('{outside}/secret.json')",
+        "SELECT * FROM read_parquet('{outside}/secret.parquet')",
+        "SELECT * FROM parquet_metadata('{outside}/secret.parquet')",
+        "DESCRIBE '{outside}/secret.parquet'",
+        "SELECT * FROM read_text('{store}/captions/../../outside/secret.txt')",
+        "SELECT * FROM read_text('{store}/link.txt')",
+        "SELECT * FROM read_text('{store}/links/secret.txt')",
+        "SELECT * FROM read_json('{store}/runs/linked.json')",
+        "SELECT * FROM read_text('{store}/*')",
+        "SELECT * FROM glob('{store}/*')",
+        "SELECT * FROM read_text('/etc/*')",
+        "SELECT * FROM glob('/etc/*')",
+        "SELECT * FROM read_text(current_setting('temp_directory') || '/../*')",
+    ],
+)
+def test_sql_cannot_read_or_list_files_outside_the_store(runner, secrets_around, query):
+    result = invoke(runner, "sql", query.format(**secrets_around), "--store", secrets_around["store"])
+    assert result.exit_code == 1, result.output
+    assert "disabled by configuration" in result.stderr and SECRET not in result.output
+    assert "next step: inspect sql opens the store's files only" in result.stderr
+
+
+def test_sql_gets_a_private_temp_directory_and_keeps_reading_the_store(runner, secrets_around):
+    store = secrets_around["store"]
+    result = invoke(
+        runner, "sql", "SELECT current_setting('temp_directory') AS t", "--store", store, "--format", "json"
+    )
+    temp_dir = Path(json.loads(result.stdout)[0]["t"])
+    assert temp_dir.is_absolute() and temp_dir.name.startswith("poutine-sql-")
+    assert not temp_dir.exists()  # removed after the query
+    part = CaptionStore.open(store).parts("captions")[0].resolve()
+    for query, expected in (
+        (f"SELECT count(*) AS n FROM read_parquet('{part}')", pq.read_metadata(part).num_rows),
+        ("SELECT count(*) AS n FROM captions", 6),
+    ):
+        result = invoke(runner, "sql", query, "--store", store, "--format", "json")
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout) == [{"n": expected}]
+    # the link among the run records is left off the allow-list: the runs view says so
+    result = invoke(runner, "sql", "SELECT run_id FROM runs", "--store", store)
+    assert result.exit_code == 1 and SECRET not in result.output
 
 
 class _Collect(HTMLParser):

@@ -7,6 +7,7 @@ with ``--format json``); hints go to stderr.
 from __future__ import annotations
 
 import secrets
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -251,21 +252,30 @@ def flags(
     )
 
 
-@app.command("sql")
+@app.command("sql", context_settings={"ignore_unknown_options": True})
 def sql(
     query: Annotated[
         str,
-        typer.Argument(help='one read-only query, e.g. "SELECT command, count(*) FROM captions GROUP BY 1"'),
+        typer.Argument(
+            help='one read-only query, e.g. "SELECT command, count(*) FROM captions GROUP BY 1"; '
+            'one that starts with "--" (a comment) is taken as the query too; "-" reads it from stdin'
+        ),
     ],
     store: StoreOpt,
     max_rows: Annotated[int | None, typer.Option("--max-rows", min=1, help="print at most N rows")] = None,
+    timeout: Annotated[
+        float, typer.Option("--timeout", min=0, help="interrupt the query after N seconds (0: no limit)")
+    ] = 300.0,
     fmt: FormatOpt = OutputFormat.table,
 ) -> None:
     """Run one read-only SQL query on the store's views (writes, COPY, ATTACH, SET, ... are refused).
 
     Views: captions, current_captions, failures, failure_log, frames, runs, checks, flags.
+    The query can open the store's files only.
     """
-    columns, rows = run_query(CaptionStore.open(store), query, max_rows=max_rows)
+    if query == "-":
+        query = sys.stdin.read()
+    columns, rows = run_query(CaptionStore.open(store), query, max_rows=max_rows, timeout=timeout)
     if fmt is OutputFormat.json:
         emit_json([dict(zip(columns, row, strict=True)) for row in rows])
         return
