@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import socket
 import subprocess
@@ -66,7 +67,9 @@ class FaultyProxy:
 
     ``faults`` is consumed one per request: ``"drop"`` closes the connection without answering,
     ``"500"`` answers HTTP 500, ``"garbage"`` answers 200 with a body that is not a completion,
-    ``"400"`` answers HTTP 400; when it is empty, requests are forwarded (``"pass"``).
+    ``"400"`` answers HTTP 400, ``"trickle"`` sends the headers of a valid completion at once and
+    then its body one byte every ``trickle_s`` (a slow server that never stays silent for long);
+    when it is empty, requests are forwarded (``"pass"``).
     """
 
     upstream: str | None
@@ -76,6 +79,8 @@ class FaultyProxy:
     in_flight: int = 0
     max_in_flight: int = 0
     auth_headers: list[str] = field(default_factory=list)
+    trickle_s: float = 0.2
+    trickled: int = 0  # trickled answers sent to the end
     port: int = 0
 
     def __post_init__(self) -> None:
@@ -114,6 +119,9 @@ class FaultyProxy:
                 if fault == "drop":
                     writer.close()
                     return
+                if fault == "trickle":
+                    await self._trickle(writer)
+                    return
                 self.in_flight += 1
                 self.max_in_flight = max(self.max_in_flight, self.in_flight)
                 try:
@@ -144,7 +152,33 @@ class FaultyProxy:
             with contextlib.suppress(Exception):
                 writer.close()
 
+    async def _trickle(self, writer: asyncio.StreamWriter) -> None:
+        """A valid chat completion, its body one byte at a time until it is sent or the client leaves."""
+        payload = json.dumps(
+            {
+                "choices": [{"message": {"role": "assistant", "content": "slow"}, "finish_reason": "stop"}],
+                "usage": {"prompt_tokens": 1, "completion_tokens": 1},
+            }
+        ).encode()
+        writer.write(
+            f"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: {len(payload)}\r\n\r\n".encode()
+        )
+        for i in range(len(payload)):
+            if writer.is_closing():
+                return
+            writer.write(payload[i : i + 1])
+            await writer.drain()
+            await asyncio.sleep(self.trickle_s)
+        self.trickled += 1
+
     def close(self) -> None:
-        self._loop.call_soon_threadsafe(self._server.close)
+        async def shutdown() -> None:  # end the handlers still at work (a trickle the client left)
+            self._server.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(timeout=5)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)

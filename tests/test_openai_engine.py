@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 
 import pytest
 from http_fixtures import FaultyProxy, transformers_serve
@@ -126,6 +127,44 @@ def test_client_errors_are_not_retried(tiny_model_dir):
         eng.close()
         proxy.close()
     assert "HTTP 400" in result.error and proxy.requests == 1
+
+
+def _generate_in_thread(eng, reqs, guard_s=10.0):
+    """The results of ``eng.generate``, or None when it has not returned within ``guard_s`` (a hang)."""
+    out = []
+    thread = threading.Thread(target=lambda: out.append(eng.generate(reqs)), daemon=True)
+    thread.start()
+    thread.join(guard_s)
+    return None if thread.is_alive() else out[0]
+
+
+def test_timeout_s_is_a_deadline_for_the_whole_request(tiny_model_dir):
+    # one byte every 0.2 s: httpx's read timeout (0.5 s) never fires, the ~130-byte answer takes ~26 s
+    proxy = FaultyProxy(None, always="trickle", trickle_s=0.2)
+    eng = engine(tiny_model_dir, proxy.url, timeout_s=0.5, max_retries=0)
+    try:
+        results = _generate_in_thread(eng, requests(1))
+        assert results is not None, "the request outlived its deadline (hang guard)"
+        [result] = results
+        assert result.text is None and "Timeout" in result.error and "timeout_s=0.5" in result.error
+        assert "(after 1 tries)" in result.error
+        assert proxy.requests == 1 and proxy.trickled == 0 and eng.stats["errors"] == 1
+    finally:
+        eng.close()
+        proxy.close()
+
+
+def test_a_request_past_its_deadline_is_retried(tiny_model_dir):
+    proxy = FaultyProxy(None, always="trickle", trickle_s=0.2)
+    eng = engine(tiny_model_dir, proxy.url, timeout_s=0.3, max_retries=2)
+    try:
+        results = _generate_in_thread(eng, requests(1))
+        assert results is not None, "the retries outlived their deadlines (hang guard)"
+        assert "Timeout" in results[0].error and "(after 3 tries)" in results[0].error
+        assert proxy.requests == 3 and eng.stats["retries"] == 2
+    finally:
+        eng.close()
+        proxy.close()
 
 
 def test_api_key_is_sent_but_never_recorded(server, tiny_model_dir, tmp_path, monkeypatch, demo_dataset):

@@ -22,6 +22,11 @@ Options: ``endpoint`` (base URLs ending in ``/v1``, comma separated), ``concurre
 (8), ``timeout_s`` (600), ``max_retries`` (4), ``backoff_s`` (1.0, doubled per retry, capped at
 30), ``api_key_env``, ``served_model`` (default: ``--model``), ``structured`` (true),
 ``image_format`` (``jpeg`` or ``png``).
+
+``timeout_s`` is the deadline for one request (one try), from connect to the last byte of the
+answer: httpx's own timeouts restart with every read, so a server that trickles its answer a byte
+at a time would hold a request for as long as it liked; the deadline ends it as a timeout, a
+transport failure retried like the others.
 """
 
 from __future__ import annotations
@@ -186,6 +191,7 @@ class OpenAIEngine(Engine):
             limits = httpx.Limits(
                 max_connections=self.options.concurrency, max_keepalive_connections=self.options.concurrency
             )
+            # httpx's connect/read/write/pool timeouts are each at most the request's deadline (_post)
             client = httpx.AsyncClient(
                 base_url=endpoint, headers=self._headers, timeout=self.options.timeout_s, limits=limits
             )
@@ -211,9 +217,16 @@ class OpenAIEngine(Engine):
         return body
 
     async def _post(self, endpoint: str, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
+        """One try: the completion and its latency; the whole exchange within ``timeout_s``."""
         t0 = time.perf_counter()
+        timeout_s = self.options.timeout_s
         try:
-            response = await self._client(endpoint).post("/chat/completions", json=body)
+            async with asyncio.timeout(timeout_s):  # not reset by each byte, as httpx's are
+                response = await self._client(endpoint).post("/chat/completions", json=body)
+        except TimeoutError:
+            raise _Transient(
+                f"{redact(endpoint)}: Timeout: no complete answer within timeout_s={timeout_s:g} s"
+            ) from None
         except (httpx.TransportError, httpx.TimeoutException) as exc:
             raise _Transient(f"{redact(endpoint)}: {type(exc).__name__}: {exc}") from None
         latency = time.perf_counter() - t0
