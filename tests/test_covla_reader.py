@@ -196,21 +196,138 @@ def _scenes(frames: list[Frame]) -> dict[str, int]:
     return out
 
 
-def test_truncated_video_fails_its_frames_images(runner, broken, tmp_path):
+def _cut_video(video: Path, frame: int) -> None:
+    """Truncate ``video`` inside the packet of ``frame`` (the index is at the front): frames
+    ``frame`` ... are lost, the ones before decode."""
+    import av
+
+    with av.open(str(video)) as container:
+        positions = [p.pos for p in container.demux(container.streams.video[0]) if p.size]
+    video.write_bytes(video.read_bytes()[: positions[frame] + 50])
+
+
+def _pixels(frame: Frame) -> list[np.ndarray]:
+    return [np.asarray(view.load()) for view in frame.views]
+
+
+CUT = 115  # the first frame lost: annotation frames 80 and 100 keep their views, 120 (t-10 = 110) does not
+
+
+def test_truncated_video_keeps_the_frames_before_the_damage(runner, broken, full, tmp_path, scripted_engine):
     root, bad, good = broken
     video = root / "videos" / f"{bad}.mp4"
-    video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])  # the index is at the front
+    _cut_video(video, CUT)
+    clean = {str(f.key): _pixels(f) for f in open_reader("covla", full.root).iter_frames()}
+    # read as a consumer does (each frame's images as it comes): the first load reads the clip, the
+    # reader then names the lost frame instead of yielding it
+    got: dict[str, list[np.ndarray]] = {}
+    issues = []
+    for item in open_reader("covla", root).iter_frames():
+        if isinstance(item, ReaderIssue):
+            issues.append(item)
+        else:
+            got[str(item.key)] = _pixels(item)
+    assert sorted(got) == sorted(k for k in clean if not k.endswith(f"{bad}/120"))
+    for key, images in got.items():  # the frames before the damage: the very pixels of the whole file
+        assert all(np.array_equal(a, b) for a, b in zip(images, clean[key], strict=True)), key
+    [issue] = issues
+    assert (issue.file, issue.record, issue.key) == (str(video), "frame 120", f"covla/train/{bad}/120")
+    assert (
+        issue.reason.startswith(f"the video ends at frame {CUT} (corrupt packet")
+        and "skipped" in issue.reason
+    )
+    # frames taken before any image is looked at are all yielded; a lost one fails its own load only
     frames, issues = _items(root)
-    assert issues == [] and _scenes(frames) == {good: 3, bad: 3}  # states and header are fine
-    with pytest.raises(OSError, match=r"frame \d+\]: corrupt packet|decoding failed") as err:
-        next(f for f in frames if f.key.scenario_id == bad).current_front.load()
-    assert str(video) in str(err.value) and "the clip's frames are skipped" in str(err.value)
+    assert issues == [] and _scenes(frames) == {good: 3, bad: 3}
+    mine = {f.key.frame_index: f for f in frames if f.key.scenario_id == bad}
+    with pytest.raises(OSError, match=rf"\[frame 120\]: the video ends at frame {CUT} ") as err:
+        mine[120].current_front.load()
+    assert str(video) in str(err.value)
+    before = zip(_pixels(mine[100]), clean[f"covla/train/{bad}/100"], strict=True)
+    assert all(np.array_equal(a, b) for a, b in before)
+    # dump and run: every frame is a record or bad input
     records, stderr, code = _dump(runner, root, "--images", str(tmp_path / "png"))
-    assert code == 0 and {r["scenario_id"] for r in records} == {good}
+    assert code == 0 and _scenes_of(records) == {good: 3, bad: 2}
     skipped = [line for line in stderr.splitlines() if line.startswith("skipped:")]
-    assert len(skipped) == 3 and all(str(video) in line and "[frame " in line for line in skipped)
+    assert len(skipped) == 1 and str(video) in skipped[0] and "frame 120" in skipped[0]
     _, stderr, code = _dump(runner, root, "--images", str(tmp_path / "png2"), "--strict")
     assert code == 1 and str(video) in stderr
+    args = ["run", "-d", "covla", "--root", str(root), "--store", str(tmp_path / "s"), *SCRIPTED]
+    result = runner.invoke(app, [*args, "--format", "json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert (report["captions"], report["bad_input"]) == (5, 1)
+
+
+def _scenes_of(records: list[dict]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in records:
+        out[r["scenario_id"]] = out.get(r["scenario_id"], 0) + 1
+    return out
+
+
+def test_truncated_video_training_frames_name_every_lost_frame(broken, full):
+    root, bad, _ = broken
+    video = root / "videos" / f"{bad}.mp4"
+    _cut_video(video, CUT)
+    options = ReaderOptions(stride_s=0.05, purpose="training", image_policy=ImagePolicy())
+    clean = [f for f in open_reader("covla", full.root, options).iter_frames() if f.key.scenario_id == bad]
+    assert [f.key.frame_index for f in clean] == list(range(75, 140))
+    items = [i for i in open_reader("covla", root, options).iter_frames() if _scenario_of(i) == bad]
+    # known before any image is looked at: the frames whose views (t-20, t-10, t) precede the damage
+    frames = [i for i in items if isinstance(i, Frame)]
+    issues = [i for i in items if isinstance(i, ReaderIssue)]
+    assert [f.key.frame_index for f in frames] == list(range(75, CUT))
+    assert [i.key for i in issues] == [f"covla/train/{bad}/{t}" for t in range(CUT, 140)]
+    assert len(frames) + len(issues) == len(clean)
+    for issue in issues:  # the view frame named is the first lost one of the window
+        t = int(issue.key.rsplit("/", 1)[1])
+        first_lost = min(f for f in (t - 20, t - 10, t) if f >= CUT)
+        assert (issue.file, issue.record) == (str(video), f"frame {first_lost}")
+        assert (
+            issue.reason
+            == f"the video ends at frame {CUT} (corrupt packet: the file is truncated or damaged): frame {t} is skipped"
+        )
+    by_key = {str(f.key): f for f in clean}
+    for frame in frames:
+        assert all(
+            np.array_equal(a, b) for a, b in zip(_pixels(frame), _pixels(by_key[str(frame.key)]), strict=True)
+        )
+
+
+def test_truncated_image_archive_keeps_the_frames_before_the_damage(mini, tmp_path):
+    root = tmp_path / "mini"
+    shutil.copytree(mini.root, root)
+    stem = mini.clips[1].stem  # the archive scene: frames 60, 70, ..., 120 as PNGs, in order
+    archive = root / "images" / f"{stem}.tar.gz"
+    archive.write_bytes(archive.read_bytes()[: archive.stat().st_size * 6 // 10])
+    clean = {
+        str(f.key): f for f in open_reader("covla", mini.root).iter_frames() if f.key.scenario_id == stem
+    }
+    frames, issues = [], []
+    for item in open_reader("covla", root).iter_frames():
+        if _scenario_of(item) != stem:
+            continue
+        if isinstance(item, ReaderIssue):
+            issues.append(item)
+        else:
+            frames.append(item)
+            assert all(
+                np.array_equal(a, b)
+                for a, b in zip(_pixels(item), _pixels(clean[str(item.key)]), strict=True)
+            )
+    assert frames and issues and len(frames) + len(issues) == len(clean) == 3
+    assert [f.key.frame_index for f in frames] == [80, 100, 120][: len(frames)]  # a prefix survives
+    for issue in issues:
+        assert issue.file == str(archive) and issue.reason.startswith(
+            "the image archive breaks off near frame"
+        )
+
+
+def _scenario_of(item: Frame | ReaderIssue) -> str | None:
+    if isinstance(item, Frame):
+        return item.key.scenario_id
+    return item.key.split("/")[2] if item.key else None
 
 
 def test_undecodable_video_skips_that_clip(broken):

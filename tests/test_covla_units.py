@@ -248,3 +248,33 @@ def test_the_generators_camera_is_the_tutorials():
         calibration_from_record({"extrinsic_matrix": [[1, 2]], "intrinsic_matrix": INTRINSIC}, 10, 10) is None
     )
     assert calibration_from_record({}, 10, 10) is None
+
+
+# --------------------------------------------------------------------------------------------- video
+def test_a_video_cut_part_way_decodes_every_frame_before_the_cut(tmp_path):
+    import av
+
+    from poutine_label.plugins.readers.covla.video import VideoClip
+    from poutine_label.synthetic.covla import _Frames, write_video
+    from poutine_label.synthetic.scene import read_number
+
+    frames = _Frames(seed=3, number_base=500)
+    whole, cut = tmp_path / "whole.mp4", tmp_path / "cut.mp4"
+    write_video(whole, frames, 60, gop=20)
+    with av.open(str(whole)) as container:
+        positions = [p.pos for p in container.demux(container.streams.video[0]) if p.size]
+    cut.write_bytes(whole.read_bytes()[: positions[45] + 50])  # inside frame 45's packet
+    wants = {i: (None,) for i in (10, 44, 45, 50)}
+    with VideoClip(whole) as clip:
+        full = clip.decode(wants)
+        assert clip.frames == 60 and clip.damage is None
+    with VideoClip(cut) as clip:
+        assert clip.header_frames == 60  # the index (at the front) still promises every frame
+        kept = clip.decode(wants)
+        # frame threads hold a few frames when the damage shows: they are drained, not lost
+        assert clip.frames == 45 and clip.stats.frames_decoded == 45
+        assert clip.damage is not None and clip.damage.frame == 45 and "corrupt packet" in clip.damage.reason
+    assert sorted(kept) == [10, 44]
+    for i in (10, 44):
+        assert read_number(kept[i][None]) == 500 + i
+        assert np.array_equal(np.asarray(kept[i][None]), np.asarray(full[i][None]))

@@ -9,10 +9,15 @@ looks at pixels decodes nothing: ``datasets dump`` without ``--images``, ``promp
 workers' clips. Memory holds the kept frames of the clips whose frames are still referenced: one
 clip, or two while a consumer's batch spans a clip boundary.
 
-A clip that cannot be read (decoder error, truncation, a frame count that disagrees with the
-states file) fails every load with an ``OSError`` naming the file, the frame and the reason; the
-error is kept, so the clip is not decoded again for its other frames. The pipeline and
-``datasets dump`` report each such frame as bad input and skip it.
+A clip damaged part way (a video truncated near its end, a corrupt packet, a decoded frame count
+below the states file's, an archive that breaks off) keeps the frames read before the damage;
+each load of a frame after it fails with an ``OSError`` naming the file, the frame and why the
+clip ends there (:meth:`ClipFrames.lost` gives that reason without raising, so the reader can
+name such frames as bad input instead of yielding them once the clip has been read). A clip that
+cannot be read at all (it does not open, or decodes to more frames than the states file has, so
+the alignment is in doubt) fails every load. Either way the outcome is kept, so the clip is not
+decoded again for its other frames, and the pipeline and ``datasets dump`` report each failing
+frame as bad input and skip it.
 """
 
 from __future__ import annotations
@@ -43,41 +48,73 @@ class ClipFrames:
     expected_frames: int  # the states file's record count
     stats: DecodeStats = field(default_factory=DecodeStats)
     _kept: Kept | None = field(default=None, init=False, repr=False)
-    _error: str | None = field(default=None, init=False, repr=False)
+    _lost: str | None = field(default=None, init=False, repr=False)  # why wanted frames are missing
 
-    def _read(self) -> None:
+    @property
+    def is_read(self) -> bool:
+        """Whether the pass has run (a load did it, or :meth:`read`)."""
+        return self._kept is not None
+
+    def read(self) -> None:
+        """Run the single pass now, if it has not run yet."""
+        if self._kept is None:
+            self._kept = {}
+            self._lost = self._read_video() if self.kind == "video" else self._read_archive()
+
+    def _read_video(self) -> str | None:
+        assert self._kept is not None
         try:
-            if self.kind == "video":
-                with VideoClip(self.path) as clip:
-                    try:
-                        kept = clip.decode(self.wants)
-                    finally:
-                        self.stats.clips += 1
-                        self.stats.frames_decoded += clip.stats.frames_decoded
-                        self.stats.frames_kept += clip.stats.frames_kept
-                        self.stats.seconds += clip.stats.seconds
-                self.stats.frames_in_clips += clip.frames or 0
-                if clip.frames != self.expected_frames:
-                    raise MediaError(
-                        clip.frames,
-                        f"the video decodes to {clip.frames} frames, the states file has {self.expected_frames} records",
-                    )
-            else:
-                kept, _ = read_archive(self.path, self.wants)
-            self._kept = kept
+            clip = VideoClip(self.path)
         except MediaError as exc:
-            where = f" [frame {exc.frame}]" if exc.frame is not None else ""
-            self._error = f"{self.path}{where}: {exc.reason} (the clip's frames are skipped)"
+            return f"{exc.reason} (the clip's frames are skipped)"
+        with clip:
+            try:
+                self._kept.update(clip.decode(self.wants))
+            finally:
+                self.stats.clips += 1
+                self.stats.frames_decoded += clip.stats.frames_decoded
+                self.stats.frames_kept += clip.stats.frames_kept
+                self.stats.seconds += clip.stats.seconds
+        decoded = clip.frames or 0
+        self.stats.frames_in_clips += decoded
+        if clip.damage is not None:
+            return f"the video ends at frame {decoded} ({clip.damage.reason})"
+        if decoded < self.expected_frames:
+            return (
+                f"the video ends at frame {decoded}, the states file has {self.expected_frames} records "
+                "(truncated or corrupt)"
+            )
+        if decoded > self.expected_frames:
+            self._kept.clear()
+            return (
+                f"the video decodes to {decoded} frames, the states file has {self.expected_frames} "
+                "records (the clip's frames are skipped)"
+            )
+        return None
+
+    def _read_archive(self) -> str | None:
+        assert self._kept is not None
+        try:
+            read_archive(self.path, self.wants, self._kept)
+        except MediaError as exc:
+            where = f"near frame {exc.frame}" if exc.frame is not None else "before its first frame"
+            return f"the image archive breaks off {where} ({exc.reason})"
+        return None
+
+    def lost(self, index: int) -> str | None:
+        """Why frame ``index`` could not be read, once the pass has run; None when it was read
+        (or the pass has not run yet)."""
+        if self._kept is None or index in self._kept:
+            return None
+        return self._lost or "the frame is not in the clip"
 
     def image(self, index: int, role: Resize | None) -> Image.Image:
-        if self._kept is None and self._error is None:
-            self._read()
-        if self._error is not None:
-            raise OSError(self._error)
+        self.read()
         assert self._kept is not None
         image = self._kept.get(index, {}).get(role)
         if image is None:
-            raise OSError(f"{self.path} [frame {index}]: the frame is not in the clip")
+            reason = self.lost(index) or "the frame is not kept at that size"
+            raise OSError(f"{self.path} [frame {index}]: {reason}")
         return image
 
 

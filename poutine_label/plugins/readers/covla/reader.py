@@ -24,10 +24,16 @@ video, a video that does not open (garbage, truncated before its index), a state
 record count differs from the video header's frame count (the whole clip is skipped: the
 alignment is in doubt); a malformed or frame-less JSON record (only that record is lost); an
 annotation frame without a state record, a speed, a chainable trajectory or a PNG (only that frame
-is lost). What only decoding shows (a video truncated after its index, a corrupt packet, a decoded
-frame count that disagrees with the states file) fails each of the clip's image loads with an
-``OSError`` naming the file, frame and reason, which the pipeline and ``datasets dump --images``
-report per frame as bad input.
+is lost). What only decoding shows is reported per annotation frame: a video truncated after its
+index or damaged part way (a corrupt packet, a decoder error, fewer decoded frames than the states
+file has) keeps the frames before the damage, and every annotation frame whose window reaches a
+frame after it is named with the video, that frame and "the video ends at frame N (...)". Until
+the clip has been read (the first image load), its frames are yielded and a lost frame's image
+load fails with an ``OSError`` saying the same, which the pipeline and ``datasets dump --images``
+report as that frame's bad input; after it, the reader yields a ``ReaderIssue`` instead of the
+frame. With ``purpose="training"`` (``export sft``, which writes the images anyway) the clip is
+read before its first frame is yielded, so every lost frame is a ``ReaderIssue``. A clip that
+decodes to more frames than the states file has fails every image load (the alignment is in doubt).
 """
 
 from __future__ import annotations
@@ -111,7 +117,8 @@ class CovlaReader(Reader):
     dataset_id: ClassVar[str] = DATASET
     supports_scenario_filter: ClassVar[bool] = True
     # Training frames have the annotation frames' inputs (the front camera at t = -1.0, -0.5, 0 s,
-    # the rebuilt past and future), so ``purpose`` changes nothing here but the stride the caller asks.
+    # the rebuilt past and future), so ``purpose`` changes only the stride the caller asks and when
+    # a clip is decoded (training: before its frames are yielded, so lost frames are ReaderIssues).
     native_stride_s: ClassVar[float | None] = 1.0 / FPS
     sft_fraction: ClassVar[float] = 0.1  # the paper: 10 % of CoVLA frames
     description: ClassVar[str] = "CoVLA full release or Mini as downloaded (videos or PNGs, states, captions)"
@@ -206,6 +213,8 @@ class CovlaReader(Reader):
             clip = ClipFrames(
                 media, scene.source_kind, self._wants(prepared), loaded.n_frames, self.decode_stats
             )
+            if self.options.purpose == "training":
+                clip.read()  # export writes these images anyway: name the lost frames before yielding
         for p in prepared:
             try:
                 views = tuple(
@@ -363,6 +372,9 @@ class CovlaReader(Reader):
             if not path.is_file():
                 raise _MissingImage(str(path), f, "image not found")
             return View(FRONT, t_s, width, height, FileImage(path, self._rel(path)))
+        lost = clip.lost(f)  # known once the clip has been read (by an earlier frame's load)
+        if lost is not None:
+            raise _MissingImage(str(clip.path), f, lost)
         current, other = self._roles()
         source = ClipFrameImage(
             clip, f, current if is_current else other, f"{self._rel(clip.path)}#frame={f}"

@@ -11,9 +11,12 @@ Each kept frame is converted straight from the decoder's YUV picture to every si
 (swscale's area filter when shrinking), so a 1928 x 1208 RGB copy never exists unless the native
 size is asked for (``resize=None``). FFmpeg's own frame and slice threads decode.
 
-Bad input raises :class:`MediaError` with the frame index where it happened: a file that does not
-open (garbage, a truncated MP4 whose index is at its end), a corrupt packet or picture, a decoder
-error (a truncated MP4 whose index is at the front), or frame timestamps that skip frames.
+A file that does not open (garbage, a truncated MP4 whose index is at its end) raises
+:class:`MediaError`. Damage met during the pass (a corrupt packet or picture, a decoder error, as
+a truncated MP4 whose index is at the front gives, or frame timestamps that skip frames) ends the
+pass there but keeps what came before: :meth:`VideoClip.decode` returns the wanted frames decoded
+in order up to the damage (the decoder is drained of the frames it still holds from good packets)
+and leaves the :class:`MediaError`, with the index of the first frame lost, in ``damage``.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import re
 import tarfile
 import time
 import zlib
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,7 +87,8 @@ class VideoClip:
         self.width = int(self._stream.codec_context.width)
         self.height = int(self._stream.codec_context.height)
         self.header_frames: int | None = int(self._stream.frames) or None
-        self.frames: int | None = None  # decoded frame count, known after decode()
+        self.frames: int | None = None  # frames decoded in order, known after decode()
+        self.damage: MediaError | None = None  # what ended decode() before the end of the file
         self.stats = DecodeStats()
 
     def __enter__(self) -> VideoClip:
@@ -103,31 +107,44 @@ class VideoClip:
         return round((frame.pts - first_pts) * base * rate)
 
     def decode(self, wants: Wants) -> Kept:
-        """Decode every frame once, in order; return the wanted ones at their wanted sizes."""
+        """Decode every frame once, in order; return the wanted ones at their wanted sizes.
+
+        The pass stops at the first damage: ``frames`` is then the number of frames decoded before
+        it (the index of the first frame lost) and ``damage`` says what happened; the wanted frames
+        before it are returned as usual. A pass that reaches the end leaves ``damage`` None.
+        """
         kept: Kept = {}
         index = 0
         first_pts: int | None = None
         started = time.perf_counter()
+
+        def take(frame: av.VideoFrame) -> None:
+            nonlocal index, first_pts
+            if frame.is_corrupt:
+                raise MediaError(index, "corrupt picture: the file is truncated or damaged")
+            if first_pts is None:
+                first_pts = frame.pts
+            stamped = self._timestamp_index(frame, first_pts)
+            if stamped is not None and stamped != index:
+                raise MediaError(index, f"decoded frame {index} carries the timestamp of frame {stamped}")
+            roles = wants.get(index)
+            if roles:
+                kept[index] = {r: _convert(frame, r) for r in roles}
+            index += 1
+
         try:
-            for packet in self._container.demux(self._stream):
-                if packet.is_corrupt:
-                    raise MediaError(index, "corrupt packet: the file is truncated or damaged")
-                for frame in packet.decode():
-                    if frame.is_corrupt:
-                        raise MediaError(index, "corrupt picture: the file is truncated or damaged")
-                    if first_pts is None:
-                        first_pts = frame.pts
-                    stamped = self._timestamp_index(frame, first_pts)
-                    if stamped is not None and stamped != index:
-                        raise MediaError(
-                            index, f"decoded frame {index} carries the timestamp of frame {stamped}"
-                        )
-                    roles = wants.get(index)
-                    if roles:
-                        kept[index] = {r: _convert(frame, r) for r in roles}
-                    index += 1
-        except av.FFmpegError as exc:
-            raise MediaError(index, f"decoding failed ({exc})") from exc
+            try:
+                for packet in self._container.demux(self._stream):
+                    if packet.is_corrupt:
+                        self._drain(take)
+                        raise MediaError(index, "corrupt packet: the file is truncated or damaged")
+                    for frame in packet.decode():
+                        take(frame)
+            except av.FFmpegError as exc:
+                self._drain(take)
+                raise MediaError(index, f"decoding failed ({exc})") from exc
+        except MediaError as exc:
+            self.damage = exc
         finally:
             self.stats.frames_decoded += index
             self.stats.frames_kept += len(kept)
@@ -135,10 +152,23 @@ class VideoClip:
         self.frames = index
         return kept
 
+    def _drain(self, take: Callable[[av.VideoFrame], None]) -> None:
+        """Hand ``take`` the frames the decoder still holds from the packets before a damaged one
+        (frame threads keep a few); a decoder error ends the draining."""
+        try:
+            for frame in self._stream.codec_context.decode(None):
+                take(frame)
+        except av.FFmpegError:
+            pass
 
-def read_archive(path: Path, wants: Wants) -> tuple[Kept, int]:
-    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames and the PNG count."""
-    kept: Kept = {}
+
+def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> tuple[Kept, int]:
+    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames and the PNG count.
+
+    The frames go into ``kept`` (a new dict when None) as they are read, so a caller that passes
+    one still has those read before a :class:`MediaError` (a truncated or corrupt archive).
+    """
+    kept = {} if kept is None else kept
     count = 0
     last = None
     try:
