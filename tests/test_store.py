@@ -152,9 +152,9 @@ def test_store_errors_name_the_problem(tmp_path):
         CaptionStore.open(tmp_path / "missing")
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "x").write_text("x")
-    with pytest.raises(StoreError) as info:
+    with pytest.raises(StoreError, match="not a caption store") as info:
         CaptionStore.open(tmp_path / "other")
-    assert "not a caption store" in info.value.hint
+    assert "store init --adopt" in info.value.hint
     store = CaptionStore.create(tmp_path / "s")
     meta = json.loads((store.root / FORMAT_FILE).read_text())
     meta["format_version"] = FORMAT_VERSION + 1

@@ -16,7 +16,8 @@ When audits happen:
 * during ``run``: each caption is audited as it is written (audit id = the run id), so
   ``inspect summary`` shows flags without an extra step;
 * ``inspect audit``: audits the captions whose latest audit is not under the current rules
-  (``RULES_HASH``: a store written before this version, or after the thresholds changed); with
+  (``RULES_HASH``: a store written before this version, or after the thresholds changed) or is
+  incomplete (fewer rules than :data:`RULES`: checks lost to a crash or a rejected row); with
   ``--all``, every caption again;
 * ``run --redo flagged`` first audits what is not audited, then re-labels the flagged frames.
 """
@@ -30,7 +31,7 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from poutine_label.audit.rules import RULES_HASH, RULES_VERSION, audit_caption
+from poutine_label.audit.rules import RULES, RULES_HASH, RULES_VERSION, audit_caption
 from poutine_label.store import CaptionStore, StoreWriter, arrow_batches
 
 AUDIT_COLUMNS = (
@@ -93,16 +94,20 @@ class AuditReport:
 
 
 def unaudited_sql(select: str = "*") -> str:
-    """Captions whose latest audit is missing or under other rules (one parameter: the hash)."""
+    """Captions whose latest audit is missing, under other rules or incomplete (params: UNAUDITED_PARAMS)."""
     return (
         f"SELECT {select} FROM captions WHERE caption_id NOT IN "
-        "(SELECT caption_id FROM checks WHERE rules_hash = ?)"
+        "(SELECT caption_id FROM checks WHERE rules_hash = ? GROUP BY caption_id "
+        "HAVING count(DISTINCT rule) >= ?)"
     )
+
+
+UNAUDITED_PARAMS = [RULES_HASH, len(RULES)]
 
 
 def unaudited_count(store: CaptionStore) -> int:
     con = store.connect()
-    return int(con.execute(unaudited_sql("count(*)"), [RULES_HASH]).fetchall()[0][0])
+    return int(con.execute(unaudited_sql("count(*)"), UNAUDITED_PARAMS).fetchall()[0][0])
 
 
 def audit_store(store: CaptionStore, *, everything: bool = False, batch_size: int = 2048) -> AuditReport:
@@ -114,14 +119,15 @@ def audit_store(store: CaptionStore, *, everything: bool = False, batch_size: in
     if everything:
         sql, params = f"SELECT {columns} FROM captions ORDER BY caption_id", []
     else:
-        sql, params = unaudited_sql(columns) + " ORDER BY caption_id", [RULES_HASH]
+        sql, params = unaudited_sql(columns) + " ORDER BY caption_id", UNAUDITED_PARAMS
     writer = StoreWriter(store.root, report.audit_id, flush_rows=50_000, flush_seconds=3600.0)
     audited_at = datetime.now(UTC)
     try:
         for batch in arrow_batches(con, sql, params, batch_size):
             for caption in batch.to_pylist():
                 rows = check_rows(caption, report.audit_id, audited_at)
-                writer.add_many("checks", rows)
+                with writer.group():  # one caption's checks in one part
+                    writer.add_many("checks", rows)
                 flags = sum(r["status"] == "flag" for r in rows)
                 report.audited += 1
                 report.flags += flags

@@ -24,6 +24,7 @@ import duckdb
 
 from poutine_label.errors import PoutineError
 from poutine_label.store import CaptionStore
+from poutine_label.store.integrity import is_read_error
 from poutine_label.store.layout import TABLES
 
 ALLOWED = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
@@ -89,6 +90,8 @@ def run_query(
     try:
         cursor = con.execute(query)
     except duckdb.Error as exc:
+        if is_read_error(exc) and (type(exc) is duckdb.Error or str(store.root.resolve()) in str(exc)):
+            raise  # a store file that cannot be read: the CLI reports a store error (exit 3)
         raise ReadOnlyQueryError(
             str(exc).strip().splitlines()[0], hint="the views: " + ", ".join(view_names(con))
         ) from exc

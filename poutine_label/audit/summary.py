@@ -102,9 +102,10 @@ def audit_summary(store: CaptionStore, con: Any, captions: int) -> dict[str, Any
     )
     stale = int(
         con.execute(
-            "SELECT count(*) FROM s_captions WHERE caption_id NOT IN "
-            "(SELECT caption_id FROM s_checks WHERE rules_hash = ?)",
-            [RULES_HASH],
+            "SELECT count(*) FROM s_captions WHERE caption_id NOT IN "  # as flags.unaudited_sql
+            "(SELECT caption_id FROM s_checks WHERE rules_hash = ? GROUP BY caption_id "
+            "HAVING count(DISTINCT rule) >= ?)",
+            [RULES_HASH, len(RULES)],
         ).fetchone()[0]  # type: ignore[index]
     )
     counts = {

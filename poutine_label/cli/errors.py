@@ -29,6 +29,7 @@ from poutine_label.errors import (
     PoutineError,
     StoreError,
 )
+from poutine_label.store.integrity import is_read_error
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -36,6 +37,10 @@ EXIT_USAGE = 2
 EXIT_STORE = 3
 EXIT_ENGINE = 4
 EXIT_INTERRUPTED = 130
+
+STORE_READ_HINT = (
+    "run `poutine-label store check --deep --store DIR`, then `--repair` to quarantine what is bad"
+)
 
 # (type, exit code, label, default next step)
 ERROR_TABLE: list[tuple[type[BaseException], int, str, str]] = [
@@ -59,6 +64,9 @@ def report_exception(exc: BaseException) -> int:
     """Print the one-line message (and the traceback in debug mode) to stderr; return the exit code."""
     if debug_enabled():
         traceback.print_exception(exc, file=sys.stderr)
+    if is_read_error(exc):  # DuckDB reads only the store's files: what it cannot read is corrupt
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        exc = StoreError(f"a store file could not be read: {first}", hint=STORE_READ_HINT)
     for exc_type, code, label, default_hint in ERROR_TABLE:
         if isinstance(exc, exc_type):
             hint = getattr(exc, "hint", None) or default_hint

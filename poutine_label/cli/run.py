@@ -205,10 +205,12 @@ def run_command(
         if interrupted:
             raise typer.Exit(EXIT_INTERRUPTED)
         return
-    rows = [[k, v] for k, v in data.items() if k not in ("issues", "error") and v is not None]
+    rows = [[k, v] for k, v in data.items() if k not in ("issues", "not_stored", "error") and v is not None]
     stdout().print(table(f"run {report.run_id}", ["", "value"], rows))
     for issue in report.issues[:20]:
         err.print(f"skipped bad input: {issue}", markup=False, highlight=False)
+    for line in report.not_stored[:20]:
+        err.print(line, markup=False, highlight=False)
     if interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
 

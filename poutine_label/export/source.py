@@ -8,7 +8,6 @@ store's run records when the store was captioned from one dataset; the run's rea
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,12 +58,9 @@ class DatasetSpec:
 
 def _runs(store: CaptionStore) -> list[dict[str, Any]]:
     out = []
-    for path in sorted((store.root / "runs").glob("*.json")):
-        try:
-            config = json.loads(path.read_text(encoding="utf-8")).get("config") or {}
-        except (OSError, json.JSONDecodeError):
-            continue
-        if config.get("dataset") and config.get("root"):
+    for record in store.run_records():  # a broken record is a StoreError, not skipped
+        config = record.get("config") or {}
+        if isinstance(config, dict) and config.get("dataset") and config.get("root"):
             out.append(config)
     return out
 

@@ -123,6 +123,7 @@ class RunReport:
     captions: int = 0
     failures: int = 0
     duplicates: int = 0
+    rejected: int = 0  # rows the store could not take (StoreWriter.rejected), named in issues
     flagged: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
@@ -131,9 +132,11 @@ class RunReport:
     status: str = "running"  # running | completed | interrupted | failed
     error: str | None = None
     issues: list[str] = field(default_factory=list)
+    not_stored: list[str] = field(default_factory=list)  # one line per rejected row
 
     def to_json(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k != "issues"} | {"issues": self.issues[:100]}
+        lists = {"issues": self.issues[:100], "not_stored": self.not_stored[:100]}
+        return {k: v for k, v in self.__dict__.items() if k not in lists} | lists
 
 
 ProgressCallback = Callable[[RunReport], None]
@@ -229,16 +232,18 @@ class CaptionRun:
             self.report.image_tokens += job.image_tokens
             if answer.ok:
                 row = caption_row(job, answer, prov)
-                if writer.add("captions", row):
-                    self.report.captions += 1
-                    checks = check_rows(row, self.run_id)
-                    writer.add_many("checks", checks)
-                    self.report.flagged += any(c["status"] == "flag" for c in checks)
-                else:
-                    self.report.duplicates += 1
+                with writer.group():  # the caption and its checks land in the same flush
+                    if writer.add("captions", row):
+                        self.report.captions += 1
+                        checks = check_rows(row, self.run_id)
+                        writer.add_many("checks", checks)
+                        self.report.flagged += any(c["status"] == "flag" for c in checks)
+                    else:
+                        self.report.duplicates += 1
             else:
                 writer.add("failures", failure_row(job, answer, prov))
                 self.report.failures += 1
+        self._count_rejected(writer)
         self._notify()
         if all(a.reason == REASON_ENGINE for a in answers):
             # Every request of the chunk failed in transport: the engine (or every endpoint) is
@@ -247,6 +252,15 @@ class CaptionRun:
                 f"every request of a chunk of {len(chunk)} failed in the engine: {answers[0].detail}",
                 hint="check the engine or endpoints, then re-run the same command: it resumes",
             )
+
+    def _count_rejected(self, writer: StoreWriter) -> None:
+        """Rows the writer could not store: a rejected caption was stored as a failure instead."""
+        for rejected in writer.take_rejected():
+            self.report.rejected += 1
+            if rejected.table == "captions":
+                self.report.captions -= 1
+                self.report.failures += 1
+            self.report.not_stored.append(str(rejected))
 
     def _notify(self) -> None:
         self.report.elapsed_s = time.monotonic() - self._t0
@@ -358,6 +372,7 @@ class CaptionRun:
         finally:
             feeder.close()
             writer.close()
+            self._count_rejected(writer)
             if self._engine is not None:
                 self._engine.close()
             self._notify()

@@ -6,7 +6,8 @@
 >>> for row in store.iter_captions(dataset="wod_e2e"):   # plain dicts
 ...     ...
 
-Views (each a snapshot of the parts present when ``connect`` is called):
+Views (each a snapshot of the parts present when ``connect`` is called; a part whose schema is not
+its table's, or a broken run record, is refused with a :class:`StoreError`, see ``integrity.py``):
 
 * ``captions``: one row per caption id (a caption written twice, by two shards, say, shows once);
 * ``failures``: the latest failure of each caption id that has no caption;
@@ -38,6 +39,7 @@ import pyarrow.dataset as pads
 from poutine_label import __version__
 from poutine_label.answers import REASON_ENGINE
 from poutine_label.errors import StoreError
+from poutine_label.store.integrity import good_parts, good_run_files, remove_temporaries
 from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
@@ -45,6 +47,7 @@ from poutine_label.store.layout import (
     TABLES,
     part_files,
     run_path,
+    unrelated_entries,
 )
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import StoreWriter
@@ -114,6 +117,14 @@ def _add_missing_columns(con: duckdb.DuckDBPyConnection, view: str, sql: str, ta
     con.execute(f"CREATE OR REPLACE VIEW {view} AS SELECT *, {extra} FROM ({sql})")
 
 
+def _not_a_store(root: Path) -> StoreError:
+    return StoreError(
+        f"{root} holds files but no {FORMAT_FILE}: not a caption store",
+        hint=f"choose an empty or new folder; if it was a store whose {FORMAT_FILE} was deleted, "
+        f"run `poutine-label store init --adopt --store {root}`",
+    )
+
+
 class CaptionStore:
     """A store directory. Use :meth:`open` for an existing store and :meth:`create` for a new one."""
 
@@ -129,10 +140,11 @@ class CaptionStore:
         if not meta_path.is_file():
             if create:
                 return cls.create(root)
-            hint = "check --store, or run `poutine-label run` to create one"
             if root.is_dir() and any(root.iterdir()):
-                hint = f"{root} exists but holds no {FORMAT_FILE}; it is not a caption store"
-            raise StoreError(f"no caption store at {root}", hint=hint)
+                raise _not_a_store(root)
+            raise StoreError(
+                f"no caption store at {root}", hint="check --store, or run `poutine-label run` to create one"
+            )
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
@@ -155,11 +167,25 @@ class CaptionStore:
         return store
 
     @classmethod
-    def create(cls, root: str | os.PathLike[str]) -> CaptionStore:
+    def create(cls, root: str | os.PathLike[str], *, adopt: bool = False) -> CaptionStore:
+        """A new store in a missing or empty folder (a folder holding other files is refused).
+
+        ``adopt``: write the format file into a folder that holds only a store's files (a store
+        whose ``poutine-store.json`` was deleted); anything else in it is refused.
+        """
         root = Path(root)
         meta_path = root / FORMAT_FILE
         if meta_path.is_file():
             return cls.open(root)
+        if root.is_dir() and any(root.iterdir()):
+            if not adopt:
+                raise _not_a_store(root)
+            unrelated = unrelated_entries(root)
+            if unrelated:
+                raise StoreError(
+                    f"{root} holds {unrelated[0]}, which is no file of a caption store: not adopted",
+                    hint="choose an empty or new folder for a new store",
+                )
         root.mkdir(parents=True, exist_ok=True)
         meta = {
             "format": FORMAT_NAME,
@@ -177,6 +203,8 @@ class CaptionStore:
 
     # ------------------------------------------------------------------ writing
     def writer(self, run_id: str, **kwargs: Any) -> StoreWriter:
+        """A writer for one run; first deletes temporaries a killed writer left (``integrity.py``)."""
+        remove_temporaries(self.root)
         return StoreWriter(self.root, run_id, known_ids=self.caption_ids(), **kwargs)
 
     def write_run(self, record: dict[str, Any]) -> Path:
@@ -189,20 +217,35 @@ class CaptionStore:
 
     # ------------------------------------------------------------------ reading
     def parts(self, table: str) -> list[Path]:
+        """Every part file of a table, good or bad (readers use :meth:`good_parts`)."""
         return part_files(self.root, table)
 
-    def _column(self, table: str, column: str) -> pa.ChunkedArray | None:
-        files = self.parts(table)
+    def good_parts(self, table: str) -> list[Path]:
+        """The table's parts; a StoreError naming the first part whose schema is not the table's."""
+        return good_parts(self.root, table)
+
+    def run_records(self) -> list[dict[str, Any]]:
+        """Every ``runs/*.json`` record; a StoreError naming the first broken one."""
+        from poutine_label.store.integrity import read_run_records
+
+        return read_run_records(self.root)
+
+    def _read(self, table: str, columns: list[str]) -> pa.Table | None:
+        files = self.good_parts(table)
         if not files:
             return None
         try:
-            return (
-                pads.dataset([str(f) for f in files], format="parquet").to_table(columns=[column]).column(0)
-            )
-        except (pa.ArrowInvalid, OSError) as exc:
+            dataset = pads.dataset([str(f) for f in files], format="parquet", schema=SCHEMAS[table])
+            return dataset.to_table(columns=columns)
+        except (pa.ArrowException, OSError) as exc:
             raise StoreError(
-                f"{self.root}/{table}: unreadable part ({exc})", hint="run `poutine-label store check`"
+                f"{self.root}/{table}: unreadable part ({' '.join(str(exc).split())})",
+                hint="run `poutine-label store check`",
             ) from exc
+
+    def _column(self, table: str, column: str) -> pa.ChunkedArray | None:
+        read = self._read(table, [column])
+        return None if read is None else read.column(0)
 
     def caption_ids(self) -> set[str]:
         col = self._column("captions", "caption_id")
@@ -210,15 +253,9 @@ class CaptionStore:
 
     def failure_ids(self, *, final_only: bool = True) -> set[str]:
         """Ids with a stored failure; ``final_only`` leaves out engine errors (nothing was answered)."""
-        files = self.parts("failures")
-        if not files:
+        table = self._read("failures", ["caption_id", "reason"])
+        if table is None:
             return set()
-        try:
-            table = pads.dataset([str(f) for f in files], format="parquet").to_table(
-                columns=["caption_id", "reason"]
-            )
-        except (pa.ArrowInvalid, OSError) as exc:
-            raise StoreError(f"{self.root}/failures: unreadable part ({exc})") from exc
         ids, reasons = table.column(0).to_pylist(), table.column(1).to_pylist()
         return {i for i, r in zip(ids, reasons, strict=True) if not final_only or r != REASON_ENGINE}
 
@@ -235,7 +272,7 @@ class CaptionStore:
         con = duckdb.connect(":memory:")
         for view, sql in _VIEW_SQL.items():
             table = _SOURCE_TABLE[view]
-            files = self.parts(table)
+            files = self.good_parts(table)
             if files:
                 src = f"read_parquet({_sql_list(files)}, union_by_name = true)"
             else:
@@ -247,7 +284,7 @@ class CaptionStore:
                 _add_missing_columns(con, view, sql.format(src=src), table)
         for view, sql in _DERIVED_VIEW_SQL.items():
             con.execute(f"CREATE VIEW {view} AS {sql}")
-        run_files = sorted((self.root / "runs").glob("*.json"))
+        run_files = good_run_files(self.root)
         if run_files:
             con.execute(
                 f"CREATE VIEW runs AS SELECT * FROM read_json_auto({_sql_list(run_files)}, union_by_name = true)"

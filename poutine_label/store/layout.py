@@ -9,6 +9,7 @@
       frames/<run_id>/part-<seq>.parquet       every frame a run saw (queued, skipped, bad input)
       checks/<audit_id>/part-<seq>.parquet     audit rule outcomes per caption (a run's id, or an audit's)
       runs/<run_id>.json                       one provenance record per run and shard
+      quarantine/<time>/...                    bad parts and run records `store check --repair` moved
 
 The parts are the truth: there is no manifest to keep in sync. Parts are written under a
 temporary name and renamed into place, so a reader never sees half a file. ``run_id`` is unique
@@ -28,6 +29,10 @@ PART_PATTERN = "{table}/{run_id}/part-{seq:06d}.parquet"
 PART_GLOB = "{table}/*/part-*.parquet"
 TMP_SUFFIX = ".tmp"
 RUN_PATTERN = "runs/{run_id}.json"
+QUARANTINE = "quarantine"
+# Top-level names a store may hold besides FORMAT_FILE (``store init --adopt`` refuses others).
+STORE_DIRS = (*TABLES, "runs", QUARANTINE)
+STORE_FILE_GLOBS = ("compaction-*.json", f"*{TMP_SUFFIX}")
 
 
 def part_path(root: Path, table: str, run_id: str, seq: int) -> Path:
@@ -40,3 +45,33 @@ def part_files(root: Path, table: str) -> list[Path]:
 
 def run_path(root: Path, run_id: str) -> Path:
     return root / RUN_PATTERN.format(run_id=run_id)
+
+
+def unrelated_entries(root: Path) -> list[str]:
+    """Files under ``root`` that are no part of a store's layout (relative paths, sorted)."""
+    out = []
+    for entry in sorted(root.iterdir()):
+        if entry.is_dir() and entry.name in STORE_DIRS:
+            if entry.name in TABLES:
+                out += [
+                    str(p.relative_to(root))
+                    for p in sorted(entry.rglob("*"))
+                    if p.is_file() and not _is_part_file(p.relative_to(entry))
+                ]
+            elif entry.name == "runs":
+                out += [
+                    str(p.relative_to(root))
+                    for p in sorted(entry.iterdir())
+                    if not (p.is_file() and (p.suffix == ".json" or p.name.endswith(TMP_SUFFIX)))
+                ]
+            continue
+        if entry.is_file() and (entry.name == FORMAT_FILE or any(entry.match(g) for g in STORE_FILE_GLOBS)):
+            continue
+        out.append(entry.name)
+    return out
+
+
+def _is_part_file(rel: Path) -> bool:
+    """``<run_id>/part-<seq>.parquet`` (or its temporary) inside a table folder."""
+    name = rel.name.removesuffix(TMP_SUFFIX)
+    return len(rel.parts) == 2 and name.startswith("part-") and name.endswith(".parquet")

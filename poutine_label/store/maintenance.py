@@ -1,4 +1,11 @@
-"""Store maintenance: ``compact`` (merge small parts) and ``check`` (every part readable).
+"""Store maintenance: ``compact`` (merge small parts), ``check`` (is every file sound) and ``repair``.
+
+``check`` validates every part's footer and schema against its table (``integrity.py``), every
+run record, and lists leftover temporaries and compaction journals; it is ok only when none is
+bad, no temporary is stale and no journal is pending. ``repair`` (``store check --repair``)
+finishes interrupted compactions, moves bad parts and broken run records to
+``quarantine/<time>/`` under their relative path (nothing is deleted) and deletes stale
+temporaries. Both, like compaction, are meant for when no job is writing.
 
 Compaction rewrites every table's parts into a few large ones without changing their content (all
 rows are kept, in part order; the views deduplicate as before). It is crash-safe through a
@@ -27,7 +34,16 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files
+from poutine_label.errors import StoreError
+from poutine_label.store.integrity import (
+    bad_parts,
+    is_stale,
+    remove_temporaries,
+    run_files,
+    run_record_problem,
+    temporaries,
+)
+from poutine_label.store.layout import QUARANTINE, TABLES, TMP_SUFFIX, part_files
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import _fsync_dir
 
@@ -38,6 +54,7 @@ JOURNAL_GLOB = "compaction-*.json"
 class CompactReport:
     tables: dict[str, dict[str, int]] = field(default_factory=dict)
     recovered: int = 0
+    removed_temporaries: int = 0
 
 
 def _write_journal(root: Path, journal: dict[str, Any]) -> Path:
@@ -85,8 +102,17 @@ def recover(root: Path) -> int:
 
 
 def compact(root: Path, *, target_rows: int = 200_000) -> CompactReport:
+    """Merge each table's parts; refuses a store with a bad part (it would be merged in)."""
     root = Path(root)
+    for table in TABLES:
+        bad = bad_parts(root, table)
+        if bad:
+            raise StoreError(
+                f"{len(bad)} bad part(s), first {bad[0].path.relative_to(root)}: {bad[0].kind}: {bad[0].reason}",
+                hint=f"run `poutine-label store check --repair --store {root}` to quarantine them, then compact",
+            )
     report = CompactReport(recovered=recover(root))
+    report.removed_temporaries = len(remove_temporaries(root, stale_only=False))
     for table in TABLES:
         old = part_files(root, table)
         if len(old) <= 1:
@@ -135,18 +161,83 @@ def _rows(parts: list[Path]) -> int:
     return sum(pq.read_metadata(p).num_rows for p in parts)
 
 
-def check(root: Path) -> dict[str, Any]:
-    """Every part's footer is readable; lists unreadable parts and leftover temporaries."""
+def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
+    """Every part's footer and schema (``deep``: and data), every run record, temporaries and
+    journals; ``ok`` if sound."""
     root = Path(root)
-    bad: list[dict[str, str]] = []
+    unreadable: list[dict[str, str]] = []
+    schema: list[dict[str, str]] = []
     rows: dict[str, int] = {}
     for table in TABLES:
         rows[table] = 0
+        bad = {b.path: b for b in bad_parts(root, table, deep=deep)}
         for part in part_files(root, table):
+            if part in bad:
+                entry = {"part": str(part.relative_to(root)), "reason": bad[part].reason}
+                (unreadable if bad[part].kind == "unreadable" else schema).append(entry)
+                continue
             try:
                 rows[table] += pq.read_metadata(part).num_rows
-            except (OSError, pa.ArrowInvalid) as exc:
-                bad.append({"part": str(part.relative_to(root)), "reason": str(exc)})
-    temporaries = [str(p.relative_to(root)) for p in root.rglob(f"*{TMP_SUFFIX}")]
+            except (OSError, pa.ArrowException) as exc:  # changed since it was validated
+                unreadable.append({"part": str(part.relative_to(root)), "reason": str(exc)})
+    broken_runs = [
+        {"run": str(path.relative_to(root)), "reason": problem}
+        for path in run_files(root)
+        if (problem := run_record_problem(path)) is not None
+    ]
+    tmps = temporaries(root)
+    stale = [str(p.relative_to(root)) for p in tmps if is_stale(p)]
     journals = [str(p.relative_to(root)) for p in root.glob(JOURNAL_GLOB)]
-    return {"rows": rows, "unreadable": bad, "temporaries": temporaries, "journals": journals, "ok": not bad}
+    return {
+        "rows": rows,
+        "unreadable": unreadable,
+        "schema": schema,
+        "broken_runs": broken_runs,
+        "temporaries": [str(p.relative_to(root)) for p in tmps],
+        "stale_temporaries": stale,
+        "journals": journals,
+        "ok": not (unreadable or schema or broken_runs or stale or journals),
+    }
+
+
+def problems_line(report: dict[str, Any]) -> str:
+    """One line naming what ``check`` found wrong (empty when ok)."""
+    counts = [
+        (len(report["unreadable"]), "unreadable part(s)"),
+        (len(report["schema"]), "part(s) with another schema"),
+        (len(report["broken_runs"]), "broken run record(s)"),
+        (len(report["stale_temporaries"]), "temporaries left by a killed writer"),
+        (len(report["journals"]), "interrupted compaction(s)"),
+    ]
+    found = ", ".join(f"{n} {what}" for n, what in counts if n)
+    first = (report["unreadable"] + report["schema"] + report["broken_runs"])[:1]
+    if first:
+        name = first[0].get("part") or first[0].get("run")
+        found += f" (first: {name}: {first[0]['reason']})"
+    return found
+
+
+def repair(root: Path, *, deep: bool = False) -> dict[str, Any]:
+    """Finish compactions, quarantine bad parts and broken run records, delete stale temporaries."""
+    root = Path(root)
+    journals = recover(root)
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
+    target = root / QUARANTINE / stamp
+    bad = [b.path for table in TABLES for b in bad_parts(root, table, deep=deep)]
+    bad += [p for p in run_files(root) if run_record_problem(p) is not None]
+    moved = []
+    for path in bad:
+        rel = path.relative_to(root)
+        (target / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target / rel)
+        moved.append(str(rel))
+        folder = path.parent
+        if folder != root / "runs" and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+    removed = [str(p.relative_to(root)) for p in remove_temporaries(root)]
+    return {
+        "journals_finished": journals,
+        "quarantined": moved,
+        "quarantine": str(target.relative_to(root)) if moved else None,
+        "removed_temporaries": removed,
+    }

@@ -1,0 +1,232 @@
+"""Is every file of a store what it claims to be? Parts, run records and leftover temporaries.
+
+A part is *good* when its footer is readable and every column it has is a column of its table with
+exactly the table's type (:data:`poutine_label.store.tables.SCHEMAS`). A part may lack columns
+added after it was written: the readers add them as NULLs. An extra column, another type, a
+0-byte or truncated file makes the part *bad*. Only footers are read (``pq.read_schema``), and the
+verdict is cached per path, size and modification time, so validating on every ``connect`` costs
+one ``stat`` per part once a process has seen it.
+
+Every reader of the store (:class:`poutine_label.store.CaptionStore`) refuses a bad part with a
+:class:`StoreError` naming it: a bad part is never mixed into a view, nor silently skipped.
+``store check --deep`` also reads every data page (a part corrupted behind a valid footer; readers
+meeting one fail with a store error, exit 3). ``poutine-label store check --repair`` moves bad parts and broken run records to
+``STORE/quarantine/<time>/`` (the same relative path; nothing is deleted).
+
+A run record (``runs/<run_id>.json``) is broken when it is not a JSON object.
+
+Temporaries (``*.tmp``) are files a writer renames into place once complete; one left behind is
+garbage from a killed writer. A writer rewrites its temporary from start to end within seconds,
+so one untouched for :data:`STALE_TMP_S` belongs to no live writer: ``store check`` reports those
+as not ok, and ``store check --repair`` and the next ``run`` delete them. ``store compact`` (run
+when no job writes) deletes every temporary outside its own compaction folders.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from poutine_label.errors import StoreError
+from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files
+
+STALE_TMP_S = 600.0
+REPAIR_HINT = "run `poutine-label store check --repair --store {root}` to quarantine it"
+
+_verdicts: dict[tuple[str, int, int, str], str | None] = {}
+
+
+@dataclass(frozen=True)
+class BadPart:
+    table: str
+    path: Path
+    kind: str  # unreadable | schema
+    reason: str
+
+
+def _same_type(have: pa.DataType, want: pa.DataType) -> bool:
+    """Type equality that ignores the names of list items (``item`` or ``element``)."""
+    if pa.types.is_fixed_size_list(want):
+        return (
+            pa.types.is_fixed_size_list(have)
+            and have.list_size == want.list_size
+            and _same_type(have.value_type, want.value_type)
+        )
+    if pa.types.is_list(want):
+        return pa.types.is_list(have) and _same_type(have.value_type, want.value_type)
+    if pa.types.is_struct(want):
+        if not pa.types.is_struct(have) or have.num_fields != want.num_fields:
+            return False
+        return all(
+            h.name == w.name and _same_type(h.type, w.type)
+            for h, w in zip(have, want, strict=True)  # type: ignore[call-overload]
+        )
+    return have.equals(want)
+
+
+def schema_problem(schema: pa.Schema, expected: pa.Schema) -> str | None:
+    """What differs between a part's schema and its table's (None when acceptable)."""
+    problems = []
+    for field in schema:
+        idx = expected.get_field_index(field.name)
+        if idx < 0:
+            problems.append(f"extra column {field.name!r}")
+        elif not _same_type(field.type, expected.field(idx).type):
+            problems.append(f"column {field.name!r} is {field.type}, expected {expected.field(idx).type}")
+    return "; ".join(problems) or None
+
+
+def part_problem(path: Path, table: str) -> BadPart | None:
+    """Why a part is bad, or None: an unreadable footer, an extra column or another type."""
+    from poutine_label.store.tables import SCHEMAS
+
+    try:
+        st = path.stat()
+    except OSError as exc:
+        return BadPart(table, path, "unreadable", exc.strerror or str(exc))
+    key = (str(path), st.st_size, st.st_mtime_ns, table)
+    if key not in _verdicts:
+        _verdicts[key] = _judge(path, table, SCHEMAS[table])
+    verdict = _verdicts[key]
+    if verdict is None:
+        return None
+    kind, _, reason = verdict.partition(":")
+    return BadPart(table, path, kind, reason)
+
+
+def _judge(path: Path, table: str, expected: pa.Schema) -> str | None:
+    if path.stat().st_size == 0:
+        return "unreadable:empty file (0 bytes)"
+    try:
+        schema = pq.read_schema(path)
+    except (OSError, pa.ArrowException) as exc:
+        return f"unreadable:{' '.join(str(exc).split())}"
+    problem = schema_problem(schema, expected)
+    return None if problem is None else f"schema:{problem}"
+
+
+def data_problem(path: Path, table: str) -> BadPart | None:
+    """Why a part's data pages cannot be read (``store check --deep``: reads the whole part)."""
+    try:
+        pq.ParquetFile(path).read()
+    except (OSError, pa.ArrowException) as exc:
+        return BadPart(table, path, "unreadable", " ".join(str(exc).split()))
+    return None
+
+
+def bad_parts(root: Path, table: str, *, deep: bool = False) -> list[BadPart]:
+    """The table's bad parts: footer and schema; with ``deep``, every data page too."""
+    out = []
+    parts = part_files(root, table)
+    for path, bad in zip(parts, _judge_all(parts, table), strict=True):
+        if bad is None and deep:
+            bad = data_problem(path, table)
+        if bad is not None:
+            out.append(bad)
+    return out
+
+
+def is_read_error(exc: BaseException) -> bool:
+    """A DuckDB error of reading a file (I/O, a file that is not what it claims, a corrupt page)."""
+    import duckdb
+
+    return isinstance(exc, duckdb.IOException | duckdb.InvalidInputException) or type(exc) is duckdb.Error
+
+
+def _judge_all(paths: list[Path], table: str) -> list[BadPart | None]:
+    """``part_problem`` of many parts; footers not seen yet are read by a few threads (a shared
+    filesystem answers many small reads in parallel faster than one after another)."""
+    if len(paths) < 32:
+        return [part_problem(p, table) for p in paths]
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        return list(pool.map(lambda p: part_problem(p, table), paths))
+
+
+def good_parts(root: Path, table: str) -> list[Path]:
+    """The table's parts, or a StoreError naming the first bad one."""
+    parts = part_files(root, table)
+    for path, bad in zip(parts, _judge_all(parts, table), strict=True):
+        if bad is not None:
+            raise StoreError(
+                f"{root}/{table}/{path.parent.name}/{path.name}: {bad.kind}: {bad.reason}",
+                hint=REPAIR_HINT.format(root=root),
+            )
+    return parts
+
+
+def run_files(root: Path) -> list[Path]:
+    return sorted((root / "runs").glob("*.json"))
+
+
+def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        return None, f"unreadable ({exc.strerror or exc})"
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return None, f"not JSON ({exc})"
+    if not isinstance(record, dict):
+        return None, f"not a JSON object ({type(record).__name__})"
+    return record, None
+
+
+def run_record_problem(path: Path) -> str | None:
+    """Why a run record is broken (unreadable, not JSON, not an object), or None."""
+    return _load_run_record(path)[1]
+
+
+def read_run_records(root: Path) -> list[dict[str, Any]]:
+    """Every run record, or a StoreError naming the first broken one."""
+    records = []
+    for path in run_files(root):
+        record, problem = _load_run_record(path)
+        if record is None:
+            raise StoreError(
+                f"{root}/runs/{path.name}: broken run record: {problem}", hint=REPAIR_HINT.format(root=root)
+            )
+        records.append(record)
+    return records
+
+
+def good_run_files(root: Path) -> list[Path]:
+    """The run records, or a StoreError naming the first broken one."""
+    read_run_records(root)
+    return run_files(root)
+
+
+def temporaries(root: Path) -> list[Path]:
+    """Every ``*.tmp`` file of the store, outside the quarantine."""
+    return sorted(p for p in root.rglob(f"*{TMP_SUFFIX}") if "quarantine" not in p.relative_to(root).parts)
+
+
+def is_stale(path: Path, now: float | None = None) -> bool:
+    try:
+        return (now or time.time()) - path.stat().st_mtime >= STALE_TMP_S
+    except OSError:
+        return False
+
+
+def remove_temporaries(root: Path, *, stale_only: bool = True) -> list[Path]:
+    """Delete leftover part and record temporaries (not a compaction's: ``maintenance.recover``)."""
+    removed = []
+    now = time.time()
+    for path in temporaries(root):
+        rel = path.relative_to(root).parts
+        if len(rel) >= 2 and rel[0] in TABLES and rel[1].startswith("compact-"):
+            continue
+        if stale_only and not is_stale(path, now):
+            continue
+        try:
+            os.unlink(path)
+        except FileNotFoundError:  # renamed or removed meanwhile
+            continue
+        removed.append(path)
+    return removed
