@@ -45,6 +45,7 @@ import duckdb
 
 from poutine_label.errors import PoutineError
 from poutine_label.store import CaptionStore
+from poutine_label.store.integrity import is_read_error
 from poutine_label.store.layout import TABLES
 
 _QUERY_HINT = "use SELECT (or WITH, DESCRIBE, SHOW, SUMMARIZE, PIVOT, EXPLAIN); the store is not changed"
@@ -209,6 +210,8 @@ def run_query(
             columns = [d[0] for d in cursor.description or []]
             rows = cursor.fetchall() if max_rows is None else cursor.fetchmany(max_rows)
         except duckdb.Error as exc:
+            if is_read_error(exc) and (type(exc) is duckdb.Error or str(store.root.resolve()) in str(exc)):
+                raise  # a store file that cannot be read: the CLI reports a store error (exit 3)
             if expired.is_set():
                 raise QueryTimeoutError(
                     f"query exceeded --timeout {timeout:g} s",
