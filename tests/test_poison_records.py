@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import shutil
 import struct
 import zlib
@@ -310,11 +311,18 @@ def _malformed(draw, good: dict) -> str | bytes:
     text = json.dumps(rec)  # NaN and Infinity as JavaScript literals, as Python's json reads them
     if draw(st.booleans()) and draw(st.booleans()):
         cut = draw(st.integers(min_value=0, max_value=len(text)))
-        return text.encode("utf-8")[:cut] + draw(st.binary(max_size=3))
+        return text.encode("utf-8")[:cut] + draw(st.binary(max_size=3)).replace(b"\n", b"")
     return text
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# Derandomized: CI sees the same examples every time (POUTINE_FUZZ_EXAMPLES=2000 for a longer hunt).
+@settings(
+    max_examples=int(os.environ.get("POUTINE_FUZZ_EXAMPLES", "60")),
+    derandomize=True,
+    database=None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(data=st.data())
 def test_fuzz_malformed_records_never_crash_and_good_ones_are_all_captioned(
     data, demo_dataset, tmp_path_factory, scripted_engine
@@ -339,7 +347,16 @@ def test_fuzz_malformed_records_never_crash_and_good_ones_are_all_captioned(
     # every bad record named by its line (a malformed record may still be a good frame: then it is captioned)
     named = {int(i.split("[line ")[1].split("]")[0]) for i in report.issues}
     for lineno in range(len(lines) + 1, len(numbered) + 1):
-        assert lineno in named or _is_a_frame(numbered[lineno - 1], captioned, report)
+        raw = numbered[lineno - 1]
+        assert lineno in named or _blank(raw) or _is_a_frame(raw, captioned, report)
+
+
+def _blank(raw: bytes) -> bool:
+    """A line the reader passes over, as it does blank lines (no record, nothing to name)."""
+    try:
+        return not raw.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        return False
 
 
 def _is_a_frame(raw: bytes, captioned: set[int], report) -> bool:
@@ -350,3 +367,25 @@ def _is_a_frame(raw: bytes, captioned: set[int], report) -> bool:
     except (ValueError, KeyError, TypeError):
         return False
     return index in captioned or (isinstance(rec, dict) and rec.get("future") is None and report.skipped > 2)
+
+
+def test_export_names_an_image_that_does_not_decode_and_writes_the_rest(dataset, tmp_path, runner):
+    """A JPEG cut in its data (its header still reads) costs the samples that need it, not the export."""
+    rec = json.loads(_lines(dataset)[0])
+    image = dataset / rec["views"][-1]["path"]
+    image.write_bytes(image.read_bytes()[:700])
+    args = [
+        "export",
+        "sft",
+        "--dataset",
+        "frames-jsonl",
+        "--root",
+        str(dataset),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    result = runner.invoke(app, [*args, "--format", "llamafactory"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["reader_issues"] >= 1
+    assert any("frames.jsonl [line 1]" in i and "image preparation failed" in i for i in summary["issues"])

@@ -115,6 +115,7 @@ def sft(
     )
     emit_json(summary)
     stderr().print(sft_summary_line(summary), markup=False, highlight=False)
+    _print_issues(summary)
 
 
 @app.command("grpo")
@@ -165,3 +166,13 @@ def grpo(
         markup=False,
         highlight=False,
     )
+    _print_issues(summary)
+
+
+def _print_issues(summary: dict) -> None:
+    """The bad input an export skipped, on stderr (the summary keeps the first 20 too)."""
+    err = stderr()
+    for issue in summary["issues"]:
+        err.print(f"skipped bad input: {issue}", markup=False, highlight=False)
+    if summary["reader_issues"] > len(summary["issues"]):
+        err.print(f"... and {summary['reader_issues'] - len(summary['issues'])} more", markup=False)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from poutine_label.export.lengths import LengthMeter
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
+from poutine_label.frames import Frame
 from poutine_label.store import CaptionStore
 
 MANIFEST = "export.json"
@@ -86,6 +88,17 @@ def _write_all(writers: dict[str, FormatWriter], parts: dict[str, list[Sample]])
             writer.abort()
         raise
     return {split: writer.commit().name for split, writer in writers.items()}
+
+
+def _built(stats: WalkStats, frame: Frame, build: Callable[..., Sample], *args: Any) -> Sample | None:
+    """A sample, or None when one of its images does not decode (named in the summary's issues)."""
+    try:
+        return build(frame, *args)
+    except Exception as exc:  # a decoder may raise anything on bad bytes: one frame is lost
+        file, record = frame.where()
+        where = f"{file} [{record}]" if record else file
+        stats.add_issue(f"{where}: image preparation failed: {type(exc).__name__}: {exc}")
+        return None
 
 
 def export_sft(
@@ -162,9 +175,11 @@ def export_sft(
             for choice in selection:
                 key = str(choice.frame.key)
                 if choice.use_caption:
-                    sample = builder.cot(choice.frame, usable[key])
+                    sample = _built(stats, choice.frame, builder.cot, usable[key])
                 else:
-                    sample = builder.trajectory(choice.frame)
+                    sample = _built(stats, choice.frame, builder.trajectory)
+                if sample is None:
+                    continue
                 validate_sample(sample)
                 lengths.add(sample)
                 writer.add(sample)
@@ -213,6 +228,7 @@ def export_sft(
         "captions_superseded": captions.duplicates,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
+        "issues": stats.issues,  # the first 20, each naming its file and record
         "lengths": lengths.to_json(),
         "warnings": _sft_warnings(per_dataset, share, store is not None),
         "settings": {
@@ -310,7 +326,9 @@ def export_grpo(
             ref = rater_reference(frame)
             if ref is None:
                 continue
-            sample = builder.grpo(frame, ref)
+            sample = _built(stats, frame, builder.grpo, ref)
+            if sample is None:
+                continue
             validate_sample(sample)
             lengths.add(sample)
             by_scenario.setdefault(scenario, []).append(sample)
@@ -350,6 +368,7 @@ def export_grpo(
         "frames": stats.frames,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
+        "issues": stats.issues,  # the first 20, each naming its file and record
         "lengths": lengths.to_json(),
         "settings": {
             "held_out": held_out,

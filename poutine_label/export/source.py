@@ -124,6 +124,11 @@ class WalkStats:
     reader_issues: int = 0
     issues: list[str] = field(default_factory=list)  # the first few, for the summary
 
+    def add_issue(self, text: str) -> None:
+        self.reader_issues += 1
+        if len(self.issues) < 20:
+            self.issues.append(text)
+
 
 def scenario_groups(
     reader: Reader, splits: Sequence[str], stats: WalkStats
@@ -139,9 +144,7 @@ def scenario_groups(
         group: list[Frame] = []
         for item in reader.iter_frames(split):
             if isinstance(item, ReaderIssue):
-                stats.reader_issues += 1
-                if len(stats.issues) < 20:
-                    stats.issues.append(str(item))
+                stats.add_issue(str(item))
                 continue
             stats.frames += 1
             if group and _scenario(group[0]) != _scenario(item):
