@@ -32,6 +32,7 @@ class ScriptedEngine(Engine):
         self.mode = config.options.get("mode", "valid")
         self.fail_after = int(config.options.get("fail_after", "-1"))
         self.delay_s = float(config.options.get("delay_s", "0"))
+        self.wait_for = config.options.get("wait_for")  # block each call until this file exists
         self.calls = 0
         # answer options (audit tests): explanation, explanation_hot (at temperature > 0), yes=a,b, speed, command
         self.answer = json.loads(json.dumps(VALID))
@@ -46,6 +47,9 @@ class ScriptedEngine(Engine):
     def generate(self, requests):
         from poutine_label.errors import EngineError
         import time
+        import os
+        while self.wait_for and not os.path.exists(self.wait_for):
+            time.sleep(0.05)
         out = []
         for req in requests:
             if self.delay_s:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -276,3 +277,187 @@ def test_each_bad_input_is_reported_once_whatever_the_worker_count(
     )
     expected = sorted(["line 1]"] + [f"line {i + 2}]" for i in (4, 10, 17, 25)])  # +1 inserted line, 1-based
     assert [s.rsplit("[", 1)[1] for s in sources] == expected
+
+
+# ---------------------------------------------------------------------- processes and locks
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+
+
+def group_processes(pgid: int) -> dict[int, str]:
+    """Live processes (zombies are dead) of process group ``pgid``: pid -> command line, from /proc."""
+    found = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue  # gone meanwhile
+        state, _ppid, group = text.rsplit(")", 1)[1].split()[:3]
+        if int(group) == pgid and state != "Z":
+            found[int(stat.parent.name)] = cmdline
+    return found
+
+
+def wait_until(condition, timeout_s: float = 60.0, what: str = "the condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def run_records(store: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in store.glob("runs/*.json")}
+
+
+@linux_only
+def test_kill_9_of_the_run_leaves_no_worker_and_no_resource_tracker(larger_dataset, tmp_path, scripted_site):
+    store, release = tmp_path / "store", tmp_path / "never-released"
+    # a queue of one keeps both workers busy (blocked on it) while the engine waits
+    args = cli(
+        store, larger_dataset, "--workers", "2", "--queue-size", "1", "--engine-opt", f"wait_for={release}"
+    )
+    proc = subprocess.Popen(
+        args,
+        env=env_with(scripted_site),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+
+        def helpers() -> dict[int, str]:
+            others = {pid: cmd for pid, cmd in group_processes(proc.pid).items() if pid != proc.pid}
+            workers = [c for c in others.values() if "spawn_main" in c]
+            return others if len(workers) == 2 else {}  # and multiprocessing's resource tracker
+
+        wait_until(helpers, what="the two feeder workers")
+        os.kill(proc.pid, signal.SIGKILL)  # the run only: its helpers must notice by themselves
+        proc.wait()
+        try:
+            wait_until(lambda: not group_processes(proc.pid), timeout_s=15, what="the helpers to exit")
+        except AssertionError:
+            raise AssertionError(
+                f"still running after kill -9 of the run: {group_processes(proc.pid)}"
+            ) from None
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_a_worker_whose_parent_dies_exits_by_the_watchdog_alone(tmp_path):
+    """The portable path (macOS, no prctl): a grandchild watching its parent exits when it dies."""
+    child = (
+        "import subprocess, sys\n"
+        "code = ('import os, time\\n'\n"
+        "        'from poutine_label.pipeline import feeder\\n'\n"
+        "        'feeder._request_parent_death_signal = lambda: False\\n'\n"
+        "        'feeder.die_with_parent(os.getppid(), period_s=0.2)\\n'\n"
+        "        'print(os.getpid(), flush=True)\\n'\n"
+        "        'time.sleep(600)\\n')\n"
+        "grandchild = subprocess.Popen([sys.executable, '-c', code], stdout=sys.stdout)\n"
+        "grandchild.wait()\n"
+    )
+    middle = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    grandchild = int(middle.stdout.readline())
+    try:
+        assert _alive(grandchild)
+        middle.kill()
+        middle.wait()
+        wait_until(lambda: not _alive(grandchild), timeout_s=15, what="the orphan to exit")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(grandchild, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state != "Z"
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the kernel
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+
+def test_a_second_run_of_the_same_frames_is_refused_until_the_first_is_killed(
+    larger_dataset, tmp_path, scripted_site
+):
+    store, release = tmp_path / "store", tmp_path / "never-released"
+    first = subprocess.Popen(
+        cli(store, larger_dataset, "--workers", "1", "--engine-opt", f"wait_for={release}"),
+        env=env_with(scripted_site),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        (first_id,) = wait_until(lambda: run_records(store), what="the first run's record")
+        # the default splits of frames-jsonl resolve to `train`: the same frames
+        second = subprocess.run(
+            cli(store, larger_dataset, "--split", "train"),
+            env=env_with(scripted_site),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert second.returncode == 3, second.stderr
+        assert f"run {first_id}" in second.stderr and "already writing the same frames" in second.stderr
+        assert "--shard I/N" in second.stderr
+        assert len(run_records(store)) == 1  # the refused run wrote nothing
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+    assert run_records(store)[first_id]["status"] == "running"
+    resumed = subprocess.run(
+        cli(store, larger_dataset), env=env_with(scripted_site), capture_output=True, text=True, timeout=300
+    )
+    assert resumed.returncode == 0, resumed.stderr  # the kernel released the killed run's lock
+    assert_complete(store)
+    records = run_records(store)
+    assert records[first_id]["status"] == "crashed"
+    assert "stopped without closing the run" in records[first_id]["error"]
+    assert [r["status"] for k, r in records.items() if k != first_id] == ["completed"]
+
+
+def test_shards_of_one_count_run_side_by_side_and_other_counts_wait(larger_dataset, tmp_path, scripted_site):
+    store, release = tmp_path / "store", tmp_path / "release"
+    held = subprocess.Popen(
+        cli(store, larger_dataset, "--shard", "0/2", "--engine-opt", f"wait_for={release}"),
+        env=env_with(scripted_site),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_until(lambda: run_records(store), what="shard 0/2's record")
+
+        def shard(label: str) -> subprocess.CompletedProcess:
+            return subprocess.run(
+                cli(store, larger_dataset, "--shard", label),
+                env=env_with(scripted_site),
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
+
+        beside = shard("1/2")
+        assert beside.returncode == 0, beside.stderr
+        beside_captions = json.loads(beside.stdout)["captions"]
+        assert beside_captions > 0
+        for label, words in (("0/3", "another shard count"), ("0/2", "already writing")):
+            refused = shard(label)
+            assert refused.returncode == 3 and words in refused.stderr, (label, refused.stderr)
+        assert held.poll() is None  # shard 0/2 held its lock all along
+    finally:
+        release.touch()
+    out, err = held.communicate(timeout=300)
+    assert held.returncode == 0, err
+    assert json.loads(out)["captions"] + beside_captions == FRAMES
+    assert_complete(store)  # together the two shards asked every frame exactly once

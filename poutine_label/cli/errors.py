@@ -8,7 +8,7 @@ Exit codes (documented in the README):
 0     success
 1     bad input, configuration or plugin problem (the message says what to fix)
 2     command-line usage error (Click's own code)
-3     the caption store is missing, corrupt or of another format version
+3     the caption store is missing, corrupt or of another format version, or another run writes the same frames
 4     the engine failed; every finished caption is stored and a re-run resumes
 130   interrupted (Ctrl-C); every finished caption is stored and a re-run resumes
 ====  ==========================================================================

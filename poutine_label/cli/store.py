@@ -10,6 +10,7 @@ import typer
 
 from poutine_label.cli.output import emit_json
 from poutine_label.store import CaptionStore
+from poutine_label.store.locks import mark_crashed
 from poutine_label.store.maintenance import check, compact
 
 app = typer.Typer(help="Maintain a caption store.", no_args_is_help=True)
@@ -28,10 +29,17 @@ def compact_command(
 
 
 @app.command("check")
-def check_command(store: StoreOpt) -> None:
-    """Read every part's footer; list unreadable parts and leftover temporaries (exit 3 if unreadable)."""
+def check_command(
+    store: StoreOpt,
+    repair: Annotated[
+        bool, typer.Option("--repair", help="mark the dead runs (records still running) crashed")
+    ] = False,
+) -> None:
+    """Read every part's footer; list unreadable parts, leftover temporaries and dead runs (exit 3 if unreadable)."""
     opened = CaptionStore.open(store)
     report = check(opened.root)
+    if repair:
+        report["marked_crashed"] = mark_crashed(opened.root, report["dead_runs"])
     emit_json(report)
     if not report["ok"]:
         raise typer.Exit(3)

@@ -8,13 +8,28 @@ one bounded queue. The engine in the main process takes jobs from the queue whil
 prepare the next ones: the GPU does not wait on the CPU, and memory stays bounded by the queue.
 
 Workers ignore SIGINT: the main process decides how to stop (drain, then terminate them).
+
+Workers die with the main process, however it dies (``kill -9`` included), so that no orphan
+holds a few hundred MB and the queue's semaphores (and multiprocessing's resource tracker, which
+exits once every process holding its pipe is gone) after a run is killed. On Linux each worker
+asks the kernel for SIGKILL when its parent dies (``PR_SET_PDEATHSIG``; the kernel sends it when
+the *thread* that started the worker exits, so the feeder must be iterated by the thread that
+keeps the run alive, as ``CaptionRun.execute`` does), then checks that the parent is still the one
+that started it (it may have died before the request). Everywhere, a watchdog thread polls the
+parent pid every second and ends the worker when it changed (macOS, or no ``prctl``).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import multiprocessing as mp
+import os
 import queue as queue_mod
 import signal
+import sys
+import threading
+import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
@@ -30,6 +45,9 @@ from poutine_label.prompts import load_prompt
 from poutine_label.store.rows import frame_row
 
 NO_FUTURE_REASON = "no ground-truth future trajectory (the annotation prompt needs one)"
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+WATCHDOG_PERIOD_S = 1.0
+ORPHAN_EXIT_CODE = 3  # what a worker exits with when it finds its parent gone
 
 
 @dataclass(frozen=True)
@@ -135,7 +153,36 @@ def _issue_owner(issue: ReaderIssue) -> str | None:
     return None
 
 
-def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any) -> None:
+def _request_parent_death_signal() -> bool:
+    """Linux: ask for SIGKILL when the parent (thread) dies. False where that is not available."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parent(parent: int, period_s: float) -> None:
+    while True:
+        if os.getppid() != parent:
+            os._exit(ORPHAN_EXIT_CODE)
+        time.sleep(period_s)
+
+
+def die_with_parent(parent: int, period_s: float = WATCHDOG_PERIOD_S) -> None:
+    """End this process when ``parent`` (the pid that started it) dies; see the module docstring."""
+    _request_parent_death_signal()
+    if os.getppid() != parent:  # the parent died before the request: nobody will signal us
+        os._exit(ORPHAN_EXIT_CODE)
+    threading.Thread(
+        target=_watch_parent, args=(parent, period_s), daemon=True, name="parent-watchdog"
+    ).start()
+
+
+def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any, parent: int) -> None:
+    die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         for event in frame_events(spec, worker, workers):
@@ -164,7 +211,7 @@ class Feeder:
         self._procs = [
             ctx.Process(
                 target=_worker_main,
-                args=(self.spec, i, self.workers, self._queue),
+                args=(self.spec, i, self.workers, self._queue, os.getpid()),
                 daemon=True,
                 name=f"poutine-feeder-{i}",
             )

@@ -15,6 +15,13 @@ Stopping:
 
 An engine exception keeps every answer already produced, marks the run ``failed`` and re-raises.
 
+One writer per frame set: before it reads the done set, a run takes the store's lock of its
+frames and configuration (``store/locks.py``; one per split it walks, keyed by dataset, split,
+model, sampling, image policy and schema, i.e. what its caption ids depend on) for its shard. A
+second run of the same frames fails at once with a ``StoreError`` naming the first; shards
+``I/N`` of one count run side by side. The lock dies with the process, so after ``kill -9`` the
+next run starts, resumes, and marks the killed run's record (still ``running``) ``crashed``.
+
 Every caption is audited as it is written (``poutine_label.audit``): its rule outcomes go to the
 ``checks`` table in the same flushes, so ``inspect summary`` shows flags without an extra step.
 ``redo`` containing ``flagged`` re-labels the frames whose current caption is flagged: each gets
@@ -26,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import platform
 import signal
 import socket
@@ -43,6 +51,7 @@ from poutine_label import __version__
 from poutine_label.answers import REASON_ENGINE, RetryPolicy, answer_requests
 from poutine_label.audit.flags import check_rows, prepare_redo
 from poutine_label.errors import DatasetError, EngineError
+from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.feeder import NO_FUTURE_REASON, Feeder, FeedSpec
@@ -55,9 +64,11 @@ from poutine_label.plugins import (
     ReaderOptions,
     SamplingParams,
     get_engine,
+    open_reader,
 )
 from poutine_label.schemas import answer_token_budget, published_schema, schema_hash
 from poutine_label.store import CaptionStore, StoreWriter
+from poutine_label.store.locks import LockScope, RunLocks, acquire_run_locks, dead_runs, mark_crashed
 from poutine_label.store.rows import Provenance, caption_row, failure_row, issue_row
 
 __all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport", "run"]
@@ -128,7 +139,7 @@ class RunReport:
     completion_tokens: int = 0
     image_tokens: int = 0
     elapsed_s: float = 0.0
-    status: str = "running"  # running | completed | interrupted | failed
+    status: str = "running"  # running | completed | interrupted | failed (| crashed, set by others)
     error: str | None = None
     issues: list[str] = field(default_factory=list)
 
@@ -189,6 +200,7 @@ class CaptionRun:
         self.model = model_identity(config.model, config.model_revision)
         self._engine: Engine | None = None
         self._engine_info: dict[str, Any] = {}
+        self._lock_paths: list[str] = []
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ stages
@@ -261,6 +273,8 @@ class CaptionRun:
             if self.report.status == "running"
             else datetime.now(UTC).isoformat(timespec="seconds"),
             "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "locks": self._lock_paths,
             "shard": {"index": self.config.shard.index, "count": self.config.shard.count},
             "config": self.config.to_json(),
             "model": self.model,
@@ -292,14 +306,49 @@ class CaptionRun:
             redo=redo or {},
         )
 
+    def lock_scopes(self) -> list[LockScope]:
+        """One lock scope per split the run walks (resolved as the feeder resolves them, so that
+        ``--split training`` and the default that means ``training`` are the same frames)."""
+        cfg = self.config
+        reader = open_reader(cfg.dataset, cfg.root, cfg.reader_options)
+        splits: list[str | None] = list(reader.default_annotation_splits(cfg.split))
+        if None in splits:  # every split: lock each, so that a run of one split conflicts
+            splits = list(reader.splits()) or [None]
+        identity = {
+            "dataset": cfg.dataset,
+            "model": self.model,
+            "sampling": cfg.sampling.to_json(),
+            "images": cfg.image_policy.to_json(),
+            "schema": self.schema_hash,
+        }
+        return [
+            LockScope(
+                content_hash({**identity, "split": split}).split(":")[-1][:24],
+                {"dataset": cfg.dataset, "split": split or "(all)", "model": self.model["name"]},
+            )
+            for split in splits
+        ]
+
     # ------------------------------------------------------------------ run
     def execute(self) -> RunReport:
         cfg = self.config
         store = CaptionStore.open(cfg.store, create=True)
+        started_at = datetime.now(UTC).isoformat(timespec="seconds")
+        holder = {"run_id": self.run_id, "started_at": started_at}
+        with acquire_run_locks(
+            store.root, self.lock_scopes(), cfg.shard.index, cfg.shard.count, holder
+        ) as locks:
+            return self._execute_locked(store, locks, started_at)
+
+    def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
+        cfg = self.config
+        self._lock_paths = locks.paths
+        # Runs of this host that died without closing their record (their lock is free).
+        mark_crashed(store.root, dead_runs(store.root, host=socket.gethostname()))
+        # Read after the lock is held: a run that finished just before sees its captions done.
         done = store.caption_ids() if "failed" in cfg.redo else store.done_ids()
         redo = prepare_redo(store) if "flagged" in cfg.redo else {}
         writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
-        started_at = datetime.now(UTC).isoformat(timespec="seconds")
         store.write_run(self._run_record(started_at))
         # --limit means "the first N frames": keep the reader's order, in this process.
         feeder = Feeder(

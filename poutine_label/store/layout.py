@@ -9,6 +9,7 @@
       frames/<run_id>/part-<seq>.parquet       every frame a run saw (queued, skipped, bad input)
       checks/<audit_id>/part-<seq>.parquet     audit rule outcomes per caption (a run's id, or an audit's)
       runs/<run_id>.json                       one provenance record per run and shard
+      locks/<scope>/shard-<I>of<N>.lock        flock of the run writing those frames (locks.py)
 
 The parts are the truth: there is no manifest to keep in sync. Parts are written under a
 temporary name and renamed into place, so a reader never sees half a file. ``run_id`` is unique

@@ -1,4 +1,4 @@
-"""Store maintenance: ``compact`` (merge small parts) and ``check`` (every part readable).
+"""Store maintenance: ``compact`` (merge small parts) and ``check`` (every part readable, dead runs).
 
 Compaction rewrites every table's parts into a few large ones without changing their content (all
 rows are kept, in part order; the views deduplicate as before). It is crash-safe through a
@@ -28,6 +28,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files
+from poutine_label.store.locks import dead_runs
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import _fsync_dir
 
@@ -149,4 +150,11 @@ def check(root: Path) -> dict[str, Any]:
                 bad.append({"part": str(part.relative_to(root)), "reason": str(exc)})
     temporaries = [str(p.relative_to(root)) for p in root.rglob(f"*{TMP_SUFFIX}")]
     journals = [str(p.relative_to(root)) for p in root.glob(JOURNAL_GLOB)]
-    return {"rows": rows, "unreadable": bad, "temporaries": temporaries, "journals": journals, "ok": not bad}
+    return {
+        "rows": rows,
+        "unreadable": bad,
+        "temporaries": temporaries,
+        "journals": journals,
+        "dead_runs": dead_runs(root),  # records still `running` whose process is gone (locks.py)
+        "ok": not bad,
+    }
