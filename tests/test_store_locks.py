@@ -147,3 +147,21 @@ def test_a_lock_held_by_another_process_is_seen_and_dies_with_it(tmp_path):
         other.wait()
     with take(tmp_path, "mine"):  # the kernel released it with the process
         pass
+
+
+def test_without_flock_a_run_warns_goes_on_and_is_judged_by_host_and_pid(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOSYS, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)  # Lustre mounted without -o flock
+    with pytest.warns(RuntimeWarning, match="does not support flock"):
+        locks = take(tmp_path, "unlocked")
+    assert not locks.supported and locks.paths == []
+    write_record(tmp_path, "gone", pid=2**22 + 7, locks=[f"locks/{TRAIN.key}/shard-0of1.lock"])
+    write_record(tmp_path, "here", pid=os.getpid(), locks=[f"locks/{TRAIN.key}/shard-0of1.lock"])
+    (tmp_path / "locks" / TRAIN.key).mkdir(parents=True, exist_ok=True)
+    (tmp_path / "locks" / TRAIN.key / "shard-0of1.lock").write_text("{}")
+    assert dead_runs(tmp_path) == ["gone"]
