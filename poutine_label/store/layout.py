@@ -10,6 +10,7 @@
       checks/<audit_id>/part-<seq>.parquet     audit rule outcomes per caption (a run's id, or an audit's)
       runs/<run_id>.json                       one provenance record per run and shard
       quarantine/<time>/...                    bad parts and run records `store check --repair` moved
+      locks/<scope>/shard-<I>of<N>.lock        flock of the run writing those frames (locks.py)
 
 The parts are the truth: there is no manifest to keep in sync. Parts are written under a
 temporary name and renamed into place, so a reader never sees half a file. ``run_id`` is unique
@@ -31,7 +32,7 @@ TMP_SUFFIX = ".tmp"
 RUN_PATTERN = "runs/{run_id}.json"
 QUARANTINE = "quarantine"
 # Top-level names a store may hold besides FORMAT_FILE (``store init --adopt`` refuses others).
-STORE_DIRS = (*TABLES, "runs", QUARANTINE)
+STORE_DIRS = (*TABLES, "runs", QUARANTINE, "locks")  # locks: store/locks.py
 STORE_FILE_GLOBS = ("compaction-*.json", f"*{TMP_SUFFIX}")
 
 

@@ -1,11 +1,12 @@
 """Store maintenance: ``compact`` (merge small parts), ``check`` (is every file sound) and ``repair``.
 
 ``check`` validates every part's footer and schema against its table (``integrity.py``), every
-run record, and lists leftover temporaries and compaction journals; it is ok only when none is
-bad, no temporary is stale and no journal is pending. ``repair`` (``store check --repair``)
-finishes interrupted compactions, moves bad parts and broken run records to
-``quarantine/<time>/`` under their relative path (nothing is deleted) and deletes stale
-temporaries. Both, like compaction, are meant for when no job is writing.
+run record, and lists leftover temporaries, compaction journals and dead runs (records still
+``running`` whose process is gone, ``locks.py``); it is ok only when no file is bad, no temporary
+is stale and no journal is pending. ``repair`` (``store check --repair``) finishes interrupted
+compactions, moves bad parts and broken run records to ``quarantine/<time>/`` under their
+relative path (nothing is deleted), deletes stale temporaries and marks dead runs ``crashed``.
+Both, like compaction, are meant for when no job is writing.
 
 Compaction rewrites every table's parts into a few large ones without changing their content (all
 rows are kept, in part order; the views deduplicate as before). It is crash-safe through a
@@ -44,6 +45,7 @@ from poutine_label.store.integrity import (
     temporaries,
 )
 from poutine_label.store.layout import QUARANTINE, TABLES, TMP_SUFFIX, part_files
+from poutine_label.store.locks import dead_runs, mark_crashed
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import _fsync_dir
 
@@ -196,6 +198,7 @@ def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
         "temporaries": [str(p.relative_to(root)) for p in tmps],
         "stale_temporaries": stale,
         "journals": journals,
+        "dead_runs": dead_runs(root),  # records still `running` whose process is gone (locks.py)
         "ok": not (unreadable or schema or broken_runs or stale or journals),
     }
 
@@ -235,9 +238,11 @@ def repair(root: Path, *, deep: bool = False) -> dict[str, Any]:
         if folder != root / "runs" and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
     removed = [str(p.relative_to(root)) for p in remove_temporaries(root)]
+    crashed = mark_crashed(root, dead_runs(root))
     return {
         "journals_finished": journals,
         "quarantined": moved,
         "quarantine": str(target.relative_to(root)) if moved else None,
         "removed_temporaries": removed,
+        "marked_crashed": crashed,
     }
