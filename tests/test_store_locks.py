@@ -70,6 +70,7 @@ def test_a_refused_run_keeps_none_of_its_locks(tmp_path):
 
 def test_dead_runs_are_the_running_records_whose_lock_is_free(tmp_path):
     root = tmp_path
+    CaptionStore.create(root)  # before the lock files: a folder with files is not adopted
     with take(root, "alive") as locks:
         write_record(root, "alive", locks=locks.paths)
         write_record(root, "killed", locks=[f"locks/{VAL.key}/shard-0of1.lock"])  # never held now
@@ -122,7 +123,7 @@ def test_store_check_lists_dead_runs_and_repair_marks_them(tmp_path, runner):
     assert json.loads(listed.stdout)["dead_runs"] == ["killed"]
     assert status(tmp_path, "killed")["status"] == "running"  # check alone changes nothing
     repaired = runner.invoke(app, ["store", "check", "--store", str(tmp_path), "--repair"])
-    assert json.loads(repaired.stdout)["marked_crashed"] == ["killed"]
+    assert json.loads(repaired.stdout)["repaired"]["marked_crashed"] == ["killed"]
     assert status(tmp_path, "killed")["status"] == "crashed"
     assert (
         json.loads(runner.invoke(app, ["store", "check", "--store", str(tmp_path)]).stdout)["dead_runs"] == []
@@ -157,6 +158,7 @@ def test_without_flock_a_run_warns_goes_on_and_is_judged_by_host_and_pid(tmp_pat
         raise OSError(errno.ENOSYS, "Function not implemented")
 
     monkeypatch.setattr(fcntl, "flock", no_flock)  # Lustre mounted without -o flock
+    CaptionStore.create(tmp_path)
     with pytest.warns(RuntimeWarning, match="does not support flock"):
         locks = take(tmp_path, "unlocked")
     assert not locks.supported and locks.paths == []
