@@ -156,6 +156,27 @@ def _rewrite(root, rec, change):
     return shard, offsets
 
 
+def offset_of(shard, name: str) -> int:
+    """The byte offset of the record of frame ``name`` in a (rewritten) shard."""
+    return next(
+        off
+        for off, d in wod_fixtures.shard_records(shard)
+        if proto.E2EDFrame.FromString(d).frame.context.name == name
+    )
+
+
+def the_one_issue(wod, root, shard, name: str):
+    """Read the dataset; exactly one issue, naming the shard, the offset of ``name`` and its frame."""
+    frames, issues = read(root)
+    (issue,) = issues
+    assert (issue.file, issue.record, issue.key) == (
+        str(shard),
+        f"offset {offset_of(shard, name)}",
+        key_of(wod, name),
+    )
+    return frames, issue
+
+
 def test_a_missing_camera(wod, root):
     rec = first_training(wod, "015")
 
@@ -167,11 +188,7 @@ def test_a_missing_camera(wod, root):
         return msg.SerializeToString()
 
     shard, _ = _rewrite(root, rec, drop_rear)
-    new_offset = next(
-        off
-        for off, d in wod_fixtures.shard_records(shard)
-        if proto.E2EDFrame.FromString(d).frame.context.name == rec.name
-    )
+    new_offset = offset_of(shard, rec.name)
     frames, issues = read(root)
     (issue,) = issues
     assert (issue.file, issue.record) == (str(shard), f"offset {new_offset}")
@@ -184,19 +201,7 @@ def test_a_missing_history_frame(wod, root):
     rec = first_training(wod, "015")
     _rewrite(root, rec, lambda data: None)
     current = wod.records[rec.name[:-3] + "020"]
-    shard = root / current.shard
-    offset = next(
-        off
-        for off, d in wod_fixtures.shard_records(shard)
-        if proto.E2EDFrame.FromString(d).frame.context.name == current.name
-    )
-    frames, issues = read(root)
-    (issue,) = issues
-    assert (issue.file, issue.record, issue.key) == (
-        str(shard),
-        f"offset {offset}",
-        key_of(wod, current.name),
-    )
+    frames, issue = the_one_issue(wod, root, root / current.shard, current.name)
     assert issue.reason == f"history frame {rec.name} (t = -0.5 s) is absent"
     assert_rest_intact(wod, frames, {issue.key})
 
@@ -240,3 +245,20 @@ def test_strict_makes_bad_input_fatal_and_the_run_records_it_otherwise(wod, root
         .fetchall()
     )
     assert rows == [(f"{root / rec.shard} [offset {rec.offset}]", rows[0][1])] and "data CRC" in rows[0][1]
+
+
+@pytest.mark.parametrize("field", ["vel_x", "pos_y"])
+def test_a_non_finite_decoded_value_skips_only_that_frame(wod, root, field):
+    """A NaN speed or coordinate in a well-formed record is refused by the frame's column model."""
+    rec = first_training(wod, "020")
+
+    def poison(data):
+        msg = proto.E2EDFrame.FromString(data)
+        values = getattr(msg.past_states, field)
+        values[len(values) - 1] = float("nan")
+        return msg.SerializeToString()
+
+    shard, _ = _rewrite(root, rec, poison)
+    frames, issue = the_one_issue(wod, root, shard, rec.name)
+    assert "finite" in issue.reason
+    assert_rest_intact(wod, frames, {issue.key})
