@@ -137,53 +137,102 @@ class Answer:
         return self.annotation is not None
 
 
+class AnswerTracker:
+    """The answer policy for requests in a stream: each result is either the request's answer or
+    the request to send next (the same prompt, the next attempt's sampling).
+
+    >>> tracker = AnswerTracker(policy)                  # doctest: +SKIP
+    >>> stream.submit(tracker.first(request))            # doctest: +SKIP
+    >>> answer, retry = tracker.result(result)           # one of the two is None
+    """
+
+    def __init__(
+        self, policy: RetryPolicy, on_attempt: Callable[[GenerationResult, Verdict], None] | None = None
+    ) -> None:
+        self.policy = policy
+        self.on_attempt = on_attempt
+        self._requests: dict[str, GenerationRequest] = {}  # as first given
+        self._attempts: dict[str, int] = {}
+        self._history: dict[str, list[str]] = {}
+
+    def __len__(self) -> int:
+        return len(self._requests)
+
+    def __contains__(self, request_id: object) -> bool:
+        return request_id in self._requests
+
+    def first(self, request: GenerationRequest) -> GenerationRequest:
+        """Start tracking ``request``; returns what to send for the first attempt."""
+        if request.request_id in self._requests:
+            raise ValueError(f"request {request.request_id!r} is already in flight")
+        self._requests[request.request_id] = request
+        self._attempts[request.request_id] = 1
+        self._history[request.request_id] = []
+        return replace(request, sampling=self.policy.sampling_for(request.sampling, 1))
+
+    def result(self, result: GenerationResult) -> tuple[Answer | None, GenerationRequest | None]:
+        """Judge one result: ``(answer, None)`` when the request is done (valid, or out of
+        attempts), else ``(None, retry)`` with the request of the next attempt."""
+        rid = result.request_id
+        original = self._requests.get(rid)
+        if original is None:
+            raise RuntimeError(f"a result for request {rid!r}, which is not in flight")
+        attempt = self._attempts[rid]
+        sampling = self.policy.sampling_for(original.sampling, attempt)
+        if result.error is not None:
+            verdict = Verdict(None, REASON_ENGINE, result.error)
+        else:
+            verdict = validate_answer(result.text, result.finish_reason)
+        if self.on_attempt is not None:
+            self.on_attempt(result, verdict)
+        if not verdict.ok:
+            self._history[rid].append(verdict.reason or "?")
+        if not verdict.ok and attempt < self.policy.max_attempts:
+            self._attempts[rid] = attempt + 1
+            return None, replace(original, sampling=self.policy.sampling_for(original.sampling, attempt + 1))
+        del self._requests[rid], self._attempts[rid]
+        answer = Answer(
+            request_id=rid,
+            annotation=verdict.annotation,
+            raw_text=result.text,
+            attempts=attempt,
+            finish_reason=result.finish_reason,
+            prompt_tokens=result.prompt_tokens,
+            completion_tokens=result.completion_tokens,
+            latency_s=result.latency_s,
+            reason=verdict.reason,
+            detail=verdict.detail,
+            sampling=sampling,
+            history=self._history.pop(rid),
+        )
+        return answer, None
+
+
 def answer_requests(
     engine: Engine,
     requests: Sequence[GenerationRequest],
     policy: RetryPolicy,
     on_attempt: Callable[[GenerationResult, Verdict], None] | None = None,
 ) -> list[Answer]:
-    """Run requests through ``engine`` under ``policy``; returns one :class:`Answer` per request, in order.
+    """Run requests through ``engine.generate`` under ``policy`` in rounds (the chunk contract);
+    returns one :class:`Answer` per request, in order. A run streams instead (``AnswerTracker``).
 
     An exception from ``engine.generate`` itself propagates: the caller keeps what was already
     answered and stops (the run stays resumable).
     """
+    tracker = AnswerTracker(policy, on_attempt)
     answers: dict[str, Answer] = {}
-    pending = list(requests)
-    attempt = 0
-    while pending and attempt < policy.max_attempts:
-        attempt += 1
-        batch = [replace(r, sampling=policy.sampling_for(r.sampling, attempt)) for r in pending]
-        results = engine.generate(batch)
-        if len(results) != len(batch):
-            raise RuntimeError(f"engine returned {len(results)} results for {len(batch)} requests")
-        retry: list[GenerationRequest] = []
-        for original, sent, result in zip(pending, batch, results, strict=True):
-            if result.error is not None:
-                verdict = Verdict(None, REASON_ENGINE, result.error)
+    pending = [tracker.first(r) for r in requests]
+    while pending:
+        results = engine.generate(pending)
+        if len(results) != len(pending):
+            raise RuntimeError(f"engine returned {len(results)} results for {len(pending)} requests")
+        pending = []
+        for result in results:
+            answer, retry = tracker.result(result)
+            if retry is not None:
+                pending.append(retry)
             else:
-                verdict = validate_answer(result.text, result.finish_reason)
-            if on_attempt is not None:
-                on_attempt(result, verdict)
-            previous = answers.get(sent.request_id)
-            history = [*previous.history] if previous else []
-            if not verdict.ok:
-                history.append(verdict.reason or "?")
-            answers[sent.request_id] = Answer(
-                request_id=sent.request_id,
-                annotation=verdict.annotation,
-                raw_text=result.text,
-                attempts=attempt,
-                finish_reason=result.finish_reason,
-                prompt_tokens=result.prompt_tokens,
-                completion_tokens=result.completion_tokens,
-                latency_s=result.latency_s,
-                reason=verdict.reason,
-                detail=verdict.detail,
-                sampling=sent.sampling,
-                history=history,
-            )
-            if not verdict.ok:
-                retry.append(original)
-        pending = retry
+                assert answer is not None
+                answers[answer.request_id] = answer
     return [answers[r.request_id] for r in requests]

@@ -24,6 +24,9 @@ from typing import Any, ClassVar, Literal
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
+from poutine_label.plugins.streaming import AsyncEngine as AsyncEngine
+from poutine_label.plugins.streaming import AsyncStream as AsyncStream
+from poutine_label.plugins.streaming import ChunkedStream, EngineStream
 
 READERS_GROUP = "poutine_label.readers"
 ENGINES_GROUP = "poutine_label.engines"
@@ -159,8 +162,22 @@ class EngineConfig:
     options: dict[str, Any] = field(default_factory=dict)
 
 
+DEFAULT_IN_FLIGHT = 8
+
+
 class Engine(ABC):
-    """Answers rendered chat requests. Validation, retries and failure records live in the core."""
+    """Answers rendered chat requests. Validation, retries and failure records live in the core.
+
+    The run drives an engine through a stream (``streaming.py``): it submits each request when
+    it is prepared, keeps up to ``max_in_flight`` in flight (``run --max-in-flight``, else
+    :meth:`default_in_flight`) and collects each result when it is finished. An engine implements one of two shapes:
+
+    * ``generate(chunk)`` only (the original contract, still complete): the core's
+      :class:`~poutine_label.plugins.streaming.ChunkedStream` answers up to ``max_in_flight``
+      requests per call;
+    * :class:`~poutine_label.plugins.streaming.AsyncEngine`'s ``async agenerate(request)``: every
+      request in flight runs concurrently and returns when it is done (vLLM, HTTP endpoints).
+    """
 
     description: ClassVar[str] = ""
 
@@ -170,6 +187,15 @@ class Engine(ABC):
     @abstractmethod
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
         """Answer a chunk of requests; results in the same order as the requests."""
+
+    def default_in_flight(self) -> int:
+        """Requests worth keeping in flight when the user does not say (``run --max-in-flight``):
+        a streaming engine, enough to keep its scheduler full; a chunk engine, its batch."""
+        return DEFAULT_IN_FLIGHT
+
+    def stream(self, max_in_flight: int) -> EngineStream:
+        """A stream for one run; a chunk engine answers ``max_in_flight`` requests per call."""
+        return ChunkedStream(self, max_in_flight)
 
     def info(self) -> dict[str, Any]:
         """Provenance: model, revision, package versions."""
