@@ -55,7 +55,7 @@ def peak_rss_mib(root: Path, store: Path, site: Path) -> tuple[float, float]:
         "scripted-model",
         "--workers",
         "1",
-        "--chunk-size",
+        "--max-in-flight",
         "8",
         "--log-format",
         "text",

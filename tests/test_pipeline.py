@@ -93,12 +93,12 @@ def test_truncated_answers_are_failures(demo_dataset, tmp_path, scripted_engine)
 def test_an_engine_error_mid_run_keeps_finished_captions_and_resumes(demo_dataset, tmp_path, scripted_engine):
     store_dir = tmp_path / "store"
     with pytest.raises(EngineError):
-        run(config(demo_dataset, store_dir, chunk_size=2, engine_options={"fail_after": "4"}))
+        run(config(demo_dataset, store_dir, max_in_flight=2, engine_options={"fail_after": "4"}))
     store = CaptionStore.open(store_dir)
     assert store.count("captions") == 4
     status = store.connect().execute("SELECT status, error FROM runs").fetchall()
     assert status[0][0] == "failed" and "scripted engine failure" in status[0][1]
-    report = run(config(demo_dataset, store_dir, chunk_size=2))
+    report = run(config(demo_dataset, store_dir, max_in_flight=2))
     assert (report.captions, report.already_done) == (2, 4)
     assert CaptionStore.open(store_dir).count("captions") == 6
 

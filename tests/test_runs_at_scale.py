@@ -72,7 +72,7 @@ def assert_complete(store: Path) -> None:
 def test_worker_processes_produce_the_same_captions(larger_dataset, tmp_path, scripted_engine):
     cfg = dict(dataset="frames-jsonl", root=larger_dataset.root, engine="scripted", model="scripted-model")
     a = run(RunConfig(**cfg, store=tmp_path / "a", workers=0))
-    b = run(RunConfig(**cfg, store=tmp_path / "b", workers=2, queue_size=4, chunk_size=3))
+    b = run(RunConfig(**cfg, store=tmp_path / "b", workers=2, queue_size=4, max_in_flight=3))
     assert a.captions == b.captions == FRAMES
     ids = [{r["caption_id"] for r in caption_rows(tmp_path / s)} for s in ("a", "b")]
     assert ids[0] == ids[1]
@@ -115,7 +115,7 @@ def test_kill_9_at_random_points_then_resume(larger_dataset, tmp_path, scripted_
 
 def test_ctrl_c_drains_flushes_and_exits_130(larger_dataset, tmp_path, scripted_site):
     store = tmp_path / "store"
-    args = cli(store, larger_dataset, "--engine-opt", "delay_s=0.25", "--chunk-size", "3", "--workers", "1")
+    args = cli(store, larger_dataset, "--engine-opt", "delay_s=0.25", "--max-in-flight", "3", "--workers", "1")
     proc = subprocess.Popen(
         args,
         env=env_with(scripted_site),

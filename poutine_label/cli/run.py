@@ -88,7 +88,16 @@ def run_command(
     max_attempts: Annotated[
         int, typer.Option("--max-attempts", min=1, help="tries per frame before a failure")
     ] = 3,
-    chunk_size: Annotated[int, typer.Option("--chunk-size", min=1, help="frames per engine call")] = 8,
+    max_in_flight: Annotated[
+        int | None,
+        typer.Option(
+            "--max-in-flight",
+            "--chunk-size",  # the name before streaming: a chunk engine's chunk is this bound
+            min=1,
+            help="requests kept in the engine at once (default: the engine's; vllm: 2 x max_num_seqs; "
+            "a chunk-only engine answers this many per call)",
+        ),
+    ] = None,
     current_front_pixels: Annotated[
         str, typer.Option("--current-front-pixels", help=CURRENT_FRONT_PIXELS_HELP)
     ] = "512x512",
@@ -183,7 +192,7 @@ def run_command(
         ),
         retry=RetryPolicy(max_attempts=max_attempts),
         image_policy=image_policy,
-        chunk_size=chunk_size,
+        max_in_flight=max_in_flight,
         redo=redo_set,
         shard=resolve_shard(shard),
         workers=workers,

@@ -1,15 +1,19 @@
-"""A caption run: feeder -> engine chunks -> answer policy -> store writer.
+"""A caption run: feeder -> engine stream -> answer policy -> store writer, with no chunk barrier.
 
-The feeder (``feeder.py``) yields prepared jobs and the frames it skipped. Jobs are answered in
-chunks of ``chunk_size``; finished captions go to the writer at once, which flushes atomic
-Parquet parts every ``flush_rows`` rows or ``flush_seconds`` seconds. The engine is loaded when the
-first job needs it, so re-opening a finished run costs only the done-set lookup.
+The feeder (``feeder.py``) yields prepared jobs and the frames it skipped. Each job goes to the
+engine's stream the moment it is prepared (``answering.py``), while fewer than ``max_in_flight``
+are in flight (``run --max-in-flight``, else the engine's ``default_in_flight()``), and each
+answer is judged and written the moment it finishes; a failed attempt re-enters the stream at
+once with the next attempt's sampling. The writer flushes atomic Parquet parts every
+``flush_rows`` rows or ``flush_seconds`` seconds. The engine is loaded when the first job needs
+it, so re-opening a finished run costs only the done-set lookup.
 
 Stopping:
 
-* Ctrl-C once: no new chunk is started; the chunk in the engine finishes, its answers are written,
-  the writer flushes, the run record says ``interrupted`` and the CLI exits with 130;
-* Ctrl-C twice: stop at once (the buffered answers are still flushed);
+* Ctrl-C once: no new frame is admitted; the requests in flight are answered (their retries
+  included) and written, the writer flushes, the run record says ``interrupted`` and the CLI
+  exits with 130;
+* Ctrl-C twice: stop at once (the answers already received are still flushed);
 * ``kill -9``: at most the rows not yet flushed are lost; every part on disk is complete (they are
   renamed into place), and the next run skips what is stored and completes the set.
 
@@ -48,19 +52,19 @@ from pathlib import Path
 from typing import Any
 
 from poutine_label import __version__
-from poutine_label.answers import REASON_ENGINE, RetryPolicy, answer_requests
+from poutine_label.answers import Answer, RetryPolicy
 from poutine_label.audit.flags import check_rows, prepare_redo
 from poutine_label.errors import DatasetError, EngineError, PoutineError
 from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
+from poutine_label.pipeline.answering import AnswerStream
 from poutine_label.pipeline.feeder import NO_FUTURE_REASON, Feeder, FeedSpec
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.sharding import Shard
 from poutine_label.plugins import (
     Engine,
     EngineConfig,
-    GenerationRequest,
     ReaderOptions,
     SamplingParams,
     get_engine,
@@ -92,7 +96,7 @@ class RunConfig:
     sampling: SamplingParams = field(default_factory=lambda: SamplingParams(max_tokens=answer_token_budget()))
     retry: RetryPolicy = field(default_factory=RetryPolicy)
     image_policy: ImagePolicy = field(default_factory=ImagePolicy)
-    chunk_size: int = 8
+    max_in_flight: int | None = None  # None: the engine's default_in_flight()
     flush_rows: int = 256
     flush_seconds: float = 30.0
     redo: frozenset[str] = frozenset()
@@ -120,7 +124,7 @@ class RunConfig:
             "sampling": self.sampling.to_json(),
             "retry": self.retry.to_json(),
             "image_policy": self.image_policy.to_json(),
-            "chunk_size": self.chunk_size,
+            "max_in_flight": self.max_in_flight,
             "redo": sorted(self.redo),
             "shard": {"index": self.shard.index, "count": self.shard.count},
             "workers": self.workers,
@@ -196,8 +200,15 @@ class CaptionRun:
     """One run (one shard) over one reader into one store. ``execute`` may be called once."""
 
     def __init__(
-        self, config: RunConfig, *, run_id: str | None = None, progress: ProgressCallback | None = None
+        self,
+        config: RunConfig,
+        *,
+        run_id: str | None = None,
+        progress: ProgressCallback | None = None,
+        engine: Engine | None = None,
     ):
+        """``engine``: an engine instance to use instead of loading ``config.engine`` (benchmarks,
+        tests); the run still closes it at the end."""
         self.config = config
         self.run_id = run_id or new_run_id(config.shard)
         self.progress = progress
@@ -205,8 +216,8 @@ class CaptionRun:
         self.schema = published_schema()
         self.schema_hash = schema_hash()
         self.model = model_identity(config.model, config.model_revision)
-        self._engine: Engine | None = None
-        self._engine_info: dict[str, Any] = {}
+        self._engine: Engine | None = engine
+        self._engine_info: dict[str, Any] = engine.info() if engine is not None else {}
         self._lock_paths: list[str] = []
         self._t0 = time.monotonic()
 
@@ -229,45 +240,27 @@ class CaptionRun:
             run_id=self.run_id,
         )
 
-    def _answer_chunk(self, chunk: list[Job], writer: StoreWriter) -> None:
-        engine = self._engine_for_run()
-        requests = [
-            GenerationRequest(
-                job.caption_id,
-                job.messages,
-                self.config.retry.sampling_for(self.config.sampling, 1 + job.redo),  # redo 0: as given
-                self.schema,
-            )
-            for job in chunk
-        ]
-        answers = answer_requests(engine, requests, self.config.retry)
+    def _write_answer(self, job: Job, answer: Answer, writer: StoreWriter) -> None:
+        """One final answer, written the moment it arrives: a caption and its checks, or a failure."""
+        self.report.prompt_tokens += answer.prompt_tokens or 0
+        self.report.completion_tokens += answer.completion_tokens or 0
+        self.report.image_tokens += job.image_tokens
         prov = self._provenance()
-        for job, answer in zip(chunk, answers, strict=True):
-            self.report.prompt_tokens += answer.prompt_tokens or 0
-            self.report.completion_tokens += answer.completion_tokens or 0
-            self.report.image_tokens += job.image_tokens
-            if answer.ok:
-                row = caption_row(job, answer, prov)
-                with writer.group():  # the caption and its checks land in the same flush
-                    if writer.add("captions", row):
-                        self.report.captions += 1
-                        checks = check_rows(row, self.run_id)
-                        writer.add_many("checks", checks)
-                        self.report.flagged += any(c["status"] == "flag" for c in checks)
-                    else:
-                        self.report.duplicates += 1
-            else:
-                writer.add("failures", failure_row(job, answer, prov))
-                self.report.failures += 1
+        if answer.ok:
+            row = caption_row(job, answer, prov)
+            with writer.group():  # the caption and its checks land in the same flush
+                if writer.add("captions", row):
+                    self.report.captions += 1
+                    checks = check_rows(row, self.run_id)
+                    writer.add_many("checks", checks)
+                    self.report.flagged += any(c["status"] == "flag" for c in checks)
+                else:
+                    self.report.duplicates += 1
+        else:
+            writer.add("failures", failure_row(job, answer, prov))
+            self.report.failures += 1
         self._count_rejected(writer)
         self._notify()
-        if all(a.reason == REASON_ENGINE for a in answers):
-            # Every request of the chunk failed in transport: the engine (or every endpoint) is
-            # down. Stop instead of walking the whole dataset; these frames are not done.
-            raise EngineError(
-                f"every request of a chunk of {len(chunk)} failed in the engine: {answers[0].detail}",
-                hint="check the engine or endpoints, then re-run the same command: it resumes",
-            )
 
     def _count_rejected(self, writer: StoreWriter) -> None:
         """Rows the writer could not store: a rejected caption was stored as a failure instead."""
@@ -374,7 +367,14 @@ class CaptionRun:
             workers=0 if cfg.limit is not None else cfg.workers,
             queue_size=cfg.queue_size,
         )
-        chunk: list[Job] = []
+        answering = AnswerStream(
+            self._engine_for_run,
+            max_in_flight=cfg.max_in_flight,
+            retry=cfg.retry,
+            sampling=cfg.sampling,
+            schema=self.schema,
+            on_answer=lambda job, answer: self._write_answer(job, answer, writer),
+        )
         try:
             with _StopSignal() as stop:
                 for event in feeder.events():
@@ -401,19 +401,19 @@ class CaptionRun:
                         if cfg.limit is not None and self.report.submitted >= cfg.limit:
                             break
                         self.report.frames_seen += 1
-                        self.report.submitted += 1
                         writer.add("frames", {**event[2], "run_id": self.run_id})
-                        chunk.append(event[1])
-                        if len(chunk) >= cfg.chunk_size:
-                            self._answer_chunk(chunk, writer)
-                            chunk = []
+                        if answering.submit(event[1]):
+                            self.report.submitted += 1
+                        else:  # the same caption id is in flight (a frame listed twice)
+                            self.report.duplicates += 1
+                    answering.poll()
                     if stop.requested:
                         break
                     if kind != "job":
                         self._notify()
-                if chunk and not stop.requested:
-                    self._answer_chunk(chunk, writer)
-                    chunk = []
+                # Ctrl-C (once) or the end of the frames: nothing new is admitted, what is in
+                # flight is answered and written.
+                answering.drain()
                 self.report.status = "interrupted" if stop.requested else "completed"
         except KeyboardInterrupt:
             self.report.status = "interrupted"
@@ -423,6 +423,7 @@ class CaptionRun:
             self.report.error = str(exc) if isinstance(exc, EngineError) else f"{type(exc).__name__}: {exc}"
             raise
         finally:
+            answering.close()
             feeder.close()
             writer.close()
             self._count_rejected(writer)
