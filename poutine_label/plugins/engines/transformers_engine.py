@@ -270,6 +270,10 @@ class TransformersEngine(Engine):
         return compiled
 
     # ------------------------------------------------------------------------------------ generation
+    def default_in_flight(self) -> int:
+        """No continuous batching here: the run's chunk (the core's adapter) is one batch."""
+        return self.options.batch_size
+
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
         results: dict[int, GenerationResult] = {}
         groups: dict[tuple[Any, ...], list[int]] = {}
