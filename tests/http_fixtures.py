@@ -68,19 +68,23 @@ class FaultyProxy:
     ``faults`` is consumed one per request: ``"drop"`` closes the connection without answering,
     ``"500"`` answers HTTP 500, ``"garbage"`` answers 200 with a body that is not a completion,
     ``"400"`` answers HTTP 400, ``"trickle"`` sends the headers of a valid completion at once and
-    then its body one byte every ``trickle_s`` (a slow server that never stays silent for long);
-    when it is empty, requests are forwarded (``"pass"``).
+    then its body one byte every ``trickle_s`` (a slow server that never stays silent for long),
+    ``"hold"`` forwards the request only once :meth:`release` is called (a slow answer, without a
+    clock); when it is empty, requests are forwarded (``"pass"``). ``by_marker`` picks the fault
+    of a particular request instead: a request whose body contains the key gets its value.
     """
 
     upstream: str | None
     faults: list[str] = field(default_factory=list)
     always: str | None = None
+    by_marker: dict[str, str] = field(default_factory=dict)
     requests: int = 0
     in_flight: int = 0
     max_in_flight: int = 0
     auth_headers: list[str] = field(default_factory=list)
     trickle_s: float = 0.2
     trickled: int = 0  # trickled answers sent to the end
+    held: int = 0  # held requests waiting for release()
     port: int = 0
 
     def __post_init__(self) -> None:
@@ -97,6 +101,7 @@ class FaultyProxy:
 
     def _serve(self) -> None:
         asyncio.set_event_loop(self._loop)
+        self._released = asyncio.Event()
         server = self._loop.run_until_complete(asyncio.start_server(self._handle, "127.0.0.1", self.port))
         self._server = server
         self._ready.set()
@@ -115,7 +120,10 @@ class FaultyProxy:
                 body = await reader.readexactly(int(headers.get("content-length", "0")))
                 self.requests += 1
                 self.auth_headers.append(headers.get("authorization", ""))
-                fault = self.faults.pop(0) if self.faults else (self.always or "pass")
+                marked = [f for marker, f in self.by_marker.items() if marker.encode() in body]
+                fault = (
+                    marked[0] if marked else self.faults.pop(0) if self.faults else (self.always or "pass")
+                )
                 if fault == "drop":
                     writer.close()
                     return
@@ -125,6 +133,11 @@ class FaultyProxy:
                 self.in_flight += 1
                 self.max_in_flight = max(self.max_in_flight, self.in_flight)
                 try:
+                    if fault == "hold":
+                        self.held += 1
+                        await self._released.wait()
+                        self.held -= 1
+                        fault = "pass"
                     if fault == "pass":
                         async with httpx.AsyncClient(timeout=600) as client:
                             up = await client.request(
@@ -170,6 +183,10 @@ class FaultyProxy:
             await writer.drain()
             await asyncio.sleep(self.trickle_s)
         self.trickled += 1
+
+    def release(self) -> None:
+        """Forward the held requests, and every later one that is to be held."""
+        self._loop.call_soon_threadsafe(self._released.set)
 
     def close(self) -> None:
         async def shutdown() -> None:  # end the handlers still at work (a trickle the client left)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import threading
 
@@ -13,7 +14,13 @@ from poutine_label.answers import RetryPolicy, answer_requests
 from poutine_label.errors import ConfigError, EngineError
 from poutine_label.pipeline import RunConfig, run
 from poutine_label.plugins import EngineConfig, GenerationRequest, SamplingParams
-from poutine_label.plugins.engines.openai_engine import OpenAIEngine, redact, to_openai_messages
+from poutine_label.plugins.engines.openai_engine import (
+    OpenAIEngine,
+    _Endpoint,
+    _SlotPool,
+    redact,
+    to_openai_messages,
+)
 from poutine_label.schemas import published_schema
 from poutine_label.store import CaptionStore
 
@@ -26,7 +33,7 @@ def server(tiny_model_dir):
         yield url
 
 
-def messages():
+def messages(text=" explain."):
     img = Image.new("RGB", (56, 56), (200, 10, 10))
     return [
         {"role": "system", "content": [{"type": "text", "text": "You are an expert labeller."}]},
@@ -35,15 +42,21 @@ def messages():
             "content": [
                 {"type": "text", "text": "Image: "},
                 {"type": "image", "image": img},
-                {"type": "text", "text": " explain."},
+                {"type": "text", "text": text},
             ],
         },
     ]
 
 
-def requests(n, max_tokens=16):
+def requests(n, max_tokens=16, texts=None):
+    texts = texts or {}
     return [
-        GenerationRequest(f"r{i}", messages(), SamplingParams(max_tokens=max_tokens), published_schema())
+        GenerationRequest(
+            f"r{i}",
+            messages(texts.get(i, " explain.")),
+            SamplingParams(max_tokens=max_tokens),
+            published_schema(),
+        )
         for i in range(n)
     ]
 
@@ -66,6 +79,47 @@ def test_bad_options_are_config_errors():
         OpenAIEngine(EngineConfig("m", {}))
     with pytest.raises(ConfigError, match="not an http"):
         OpenAIEngine(EngineConfig("m", {"endpoint": "ftp://x"}))
+
+
+def test_default_in_flight_is_twice_the_slots():
+    eng = engine("m", "http://a:8000/v1", "http://b:8000/v1", concurrency=3)
+    assert eng.default_in_flight() == 2 * 2 * 3
+
+
+def _pool(n_endpoints, concurrency, backoff_s=0.0):
+    endpoints = [_Endpoint(f"http://e{i}/v1", None, i) for i in range(n_endpoints)]
+    return endpoints, _SlotPool.over(endpoints, concurrency, backoff_s)
+
+
+def test_a_request_takes_the_least_loaded_endpoint_and_a_healthy_slot_first():
+    async def scenario():
+        (a, b), pool = _pool(2, 2)
+        taken = [await pool.acquire() for _ in range(4)]
+        assert [s.endpoint for s in taken] == [a, b, a, b]
+        pool.release(taken[0], False)  # a's slot failed (rested at once: backoff 0)
+        pool.release(taken[1], True)
+        assert (await pool.acquire()).endpoint is b  # b is as loaded, and its slot did not fail
+        assert (await pool.acquire()) is taken[0]  # the failed slot still takes work when it is all there is
+
+    asyncio.run(scenario())
+
+
+def test_waiting_requests_get_slots_in_order_and_a_resting_slot_wakes_them():
+    async def scenario():
+        _, pool = _pool(1, 1, backoff_s=0.05)
+        slot = await pool.acquire()
+        first = asyncio.ensure_future(pool.acquire())
+        cancelled = asyncio.ensure_future(pool.acquire())
+        last = asyncio.ensure_future(pool.acquire())
+        await asyncio.sleep(0)
+        cancelled.cancel()
+        pool.release(slot, False)  # resting: no waiter gets it until its timer fires
+        assert not first.done()
+        assert await asyncio.wait_for(first, 10) is slot  # 10 s: a hang guard, not a timing
+        pool.release(slot, True)
+        assert await asyncio.wait_for(last, 10) is slot and cancelled.cancelled()
+
+    asyncio.run(scenario())
 
 
 def test_real_server_answers_with_bounded_concurrency(server, tiny_model_dir):
@@ -162,6 +216,64 @@ def test_a_request_past_its_deadline_is_retried(tiny_model_dir):
         assert results is not None, "the retries outlived their deadlines (hang guard)"
         assert "Timeout" in results[0].error and "(after 3 tries)" in results[0].error
         assert proxy.requests == 3 and eng.stats["retries"] == 2
+    finally:
+        eng.close()
+        proxy.close()
+
+
+def _collect_until(stream, done, want):
+    """Collect into ``done`` (by request id) until ``want`` is in it; each wait is a hang guard."""
+    while not want <= done.keys():
+        batch = stream.collect(60)
+        assert batch, f"no result within 60 s; still missing {sorted(want - done.keys())} (hang guard)"
+        for result in batch:
+            assert result.request_id not in done
+            done[result.request_id] = result
+
+
+def test_the_stream_hands_over_each_result_as_it_finishes(server, tiny_model_dir):
+    # r0's answer is held back by the proxy and r3 is refused: the other four still come back
+    # through the second slot, each as it finishes, while r0 keeps the first slot
+    proxy = FaultyProxy(server, by_marker={"HOLD-ME": "hold", "REFUSE-ME": "400"})
+    eng = engine(tiny_model_dir, proxy.url, concurrency=2)
+    reqs = requests(6, texts={0: " HOLD-ME", 3: " REFUSE-ME"})
+    stream = eng.stream(eng.default_in_flight())
+    done = {}
+    try:
+        for request in reqs:
+            stream.submit(request)
+        assert stream.in_flight == 6
+        _collect_until(stream, done, {"r1", "r2", "r3", "r4", "r5"})
+        assert "r0" not in done and stream.in_flight == 1 and proxy.held == 1
+        assert stream.collect(0) == []
+        proxy.release()
+        _collect_until(stream, done, {"r0"})
+        assert stream.in_flight == 0
+    finally:
+        stream.close()
+        eng.close()
+        proxy.close()
+    assert "HTTP 400" in done["r3"].error and done["r3"].text is None
+    for rid in ("r0", "r1", "r2", "r4", "r5"):
+        assert done[rid].error is None and done[rid].text and done[rid].completion_tokens, rid
+    assert proxy.requests == 6 and proxy.max_in_flight == 2 and eng.stats["retries"] == 0
+
+
+def test_a_closed_stream_gives_its_slots_back(server, tiny_model_dir):
+    proxy = FaultyProxy(server, by_marker={"HOLD-ME": "hold"})
+    eng = engine(tiny_model_dir, proxy.url, concurrency=1)
+    try:
+        stream = eng.stream(2)
+        stream.submit(requests(1, texts={0: " HOLD-ME"})[0])
+        for _ in range(600):  # until the proxy holds it (a hang guard of 60 s, not a timing)
+            if proxy.held:
+                break
+            threading.Event().wait(0.1)
+        assert proxy.held == 1
+        stream.close()  # cancels the held request: its one slot must come back
+        results = _generate_in_thread(eng, requests(1), guard_s=60)
+        assert results is not None, "the cancelled request kept the only slot (hang guard)"
+        assert results[0].error is None and results[0].text
     finally:
         eng.close()
         proxy.close()

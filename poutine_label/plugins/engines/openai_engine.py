@@ -1,12 +1,22 @@
 """The ``openai`` engine: OpenAI-compatible chat endpoints, such as ``vllm serve`` replicas.
 
 This is how one job spreads over many nodes: start ``vllm serve`` on each (or one data-parallel
-deployment) and give every base URL to ``--endpoint``. Requests of a chunk go into one queue; each
-endpoint runs ``concurrency`` workers that pull from it, so a fast replica takes more work and a
-dead one takes none. Transport failures (connection errors, timeouts, HTTP 408/409/429/5xx, a body
-that is not a chat completion) are retried with exponential backoff and jitter, on any endpoint,
-up to ``max_retries`` times; then the request comes back as an engine error, which the core's
-answer policy counts as a failed attempt (the frame is asked again, then stored as a failure).
+deployment) and give every base URL to ``--endpoint``. The engine streams (an
+:class:`~poutine_label.plugins.AsyncEngine`): each request, submitted the moment the run has
+prepared it, encodes its images off the event loop and then waits, first come first served, for a
+slot; each endpoint has ``concurrency`` slots (its connections). A request starts as soon as any
+slot frees, never when a chunk starts, so no endpoint waits for another request's slow answer. It
+takes the best free slot: one whose last try did not fail, on the least loaded endpoint. So a fast
+replica takes more work and a dead one takes none: a slot whose try failed rests (``backoff_s``,
+doubled per consecutive failure of that slot, capped at 30 s, with jitter) before it takes another
+request, while the request is tried again at once on whichever slot frees. Transport failures
+(connection errors, timeouts, HTTP 408/409/429/5xx, a body that is not a chat completion) are
+retried so, on any endpoint, up to ``max_retries`` times; then the request comes back with an
+error, which the core's answer policy counts as a failed attempt (the frame is asked again, then
+stored as a failure). A client error (another HTTP 4xx) is that request's error at once.
+
+The run keeps :meth:`OpenAIEngine.default_in_flight` requests in flight unless told otherwise:
+twice the slots, so that a request stands encoded and ready for each slot that frees.
 
 Structured output is requested with the OpenAI ``response_format`` JSON-schema form, which
 ``vllm serve`` honours. Start the server with whitespace disabled, as for the offline engine::
@@ -18,10 +28,10 @@ Structured output is requested with the OpenAI ``response_format`` JSON-schema f
 The API key is read from the environment variable named by ``api_key_env`` (default
 ``OPENAI_API_KEY``; unset means no key) and is never logged or stored.
 
-Options: ``endpoint`` (base URLs ending in ``/v1``, comma separated), ``concurrency`` per endpoint
-(8), ``timeout_s`` (600), ``max_retries`` (4), ``backoff_s`` (1.0, doubled per retry, capped at
-30), ``api_key_env``, ``served_model`` (default: ``--model``), ``structured`` (true),
-``image_format`` (``jpeg`` or ``png``).
+Options: ``endpoint`` (base URLs ending in ``/v1``, comma separated), ``concurrency`` slots per
+endpoint (8), ``timeout_s`` (600), ``max_retries`` (4), ``backoff_s`` (1.0: a slot's rest after a
+failed try, doubled per consecutive failure, capped at 30 s), ``api_key_env``, ``served_model``
+(default: ``--model``), ``structured`` (true), ``image_format`` (``jpeg`` or ``png``).
 
 ``timeout_s`` is the deadline for one request (one try), from connect to the last byte of the
 answer: httpx's own timeouts restart with every read, so a server that trickles its answer a byte
@@ -33,13 +43,13 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import io
 import os
 import random
-import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, ClassVar
 from urllib.parse import urlsplit, urlunsplit
@@ -47,9 +57,10 @@ from urllib.parse import urlsplit, urlunsplit
 import httpx
 
 from poutine_label.errors import ConfigError, EngineError
-from poutine_label.plugins import Engine, EngineConfig, GenerationRequest, GenerationResult
+from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
 
 RETRY_STATUS = {408, 409, 425, 429, 500, 502, 503, 504}
+MAX_BACKOFF_S = 30.0
 
 
 class _Transient(Exception):
@@ -167,8 +178,111 @@ def to_openai_messages(messages: list[dict[str, Any]], image_format: str = "jpeg
     return out
 
 
-class OpenAIEngine(Engine):
-    """Chat completions over HTTP against one or more OpenAI-compatible endpoints."""
+# ------------------------------------------------------------------------------------------ slots
+@dataclass(eq=False)
+class _Endpoint:
+    url: str
+    client: httpx.AsyncClient
+    index: int
+    busy: int = 0  # its slots answering a request now
+
+
+@dataclass(eq=False)
+class _Slot:
+    endpoint: _Endpoint
+    failures: int = 0  # consecutive failed tries on this slot (its backoff doubles with each)
+    rest_until: float = 0.0  # loop time before which it takes no request
+    busy: bool = False
+
+
+@dataclass(eq=False)
+class _SlotPool:
+    """Every endpoint's slots, handed to the waiting requests first come, first served.
+
+    Lives on the engine's event loop and is used only there (no locks). A slot is free when it is
+    not busy and not resting; of the free slots, a request takes one whose last try did not fail,
+    then the one on the least loaded endpoint, then the first endpoint given. A slot that rests
+    wakes the waiters by a timer, since no release will.
+    """
+
+    slots: list[_Slot]
+    backoff_s: float
+    _waiters: deque[asyncio.Future[_Slot]] = field(default_factory=deque, init=False)
+    _timer: asyncio.TimerHandle | None = field(default=None, init=False)
+
+    @classmethod
+    def over(cls, endpoints: list[_Endpoint], concurrency: int, backoff_s: float) -> _SlotPool:
+        return cls([_Slot(e) for e in endpoints for _ in range(concurrency)], backoff_s)
+
+    async def acquire(self) -> _Slot:
+        """The best free slot, once one is free and every request that waited before has one."""
+        if not self._waiters:
+            slot = self._best(asyncio.get_running_loop().time())
+            if slot is not None:
+                return self._take(slot)
+        waiter: asyncio.Future[_Slot] = asyncio.get_running_loop().create_future()
+        self._waiters.append(waiter)
+        self._arm()
+        try:
+            return await waiter
+        except asyncio.CancelledError:
+            if waiter.done() and not waiter.cancelled():  # handed a slot as it was cancelled
+                self.release(waiter.result(), None)
+            with contextlib.suppress(ValueError):
+                self._waiters.remove(waiter)
+            raise
+
+    def release(self, slot: _Slot, healthy: bool | None) -> None:
+        """Give ``slot`` back. ``healthy``: its try succeeded (True: its backoff resets), failed in
+        transport (False: it rests before it takes another), or says nothing of the endpoint (None)."""
+        slot.busy = False
+        slot.endpoint.busy -= 1
+        if healthy:
+            slot.failures = 0
+        elif healthy is False:
+            slot.failures += 1
+            delay = min(MAX_BACKOFF_S, self.backoff_s * 2 ** (slot.failures - 1))
+            slot.rest_until = asyncio.get_running_loop().time() + delay * (0.5 + random.random() / 2)
+        self._dispatch()
+
+    def _best(self, now: float) -> _Slot | None:
+        free = [s for s in self.slots if not s.busy and s.rest_until <= now]
+        return min(free, key=lambda s: (s.failures > 0, s.endpoint.busy, s.endpoint.index), default=None)
+
+    def _take(self, slot: _Slot) -> _Slot:
+        slot.busy = True
+        slot.endpoint.busy += 1
+        return slot
+
+    def _dispatch(self) -> None:
+        now = asyncio.get_running_loop().time()
+        while self._waiters:
+            if self._waiters[0].done():  # its request was cancelled
+                self._waiters.popleft()
+                continue
+            slot = self._best(now)
+            if slot is None:
+                break
+            self._waiters.popleft().set_result(self._take(slot))
+        self._arm()
+
+    def _arm(self) -> None:
+        """While requests wait, dispatch again when the first resting slot has rested."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if not self._waiters:
+            return
+        loop = asyncio.get_running_loop()
+        resting = [s.rest_until for s in self.slots if not s.busy and s.rest_until > loop.time()]
+        if resting:
+            self._timer = loop.call_at(min(resting), self._dispatch)
+
+
+# ----------------------------------------------------------------------------------------- engine
+class OpenAIEngine(AsyncEngine, Engine):
+    """Chat completions over HTTP against one or more OpenAI-compatible endpoints, one coroutine
+    per request (``generate(chunk)`` comes from :class:`~poutine_label.plugins.AsyncEngine`)."""
 
     description: ClassVar[str] = "OpenAI-compatible endpoints (vllm serve replicas): concurrency, retries"
 
@@ -178,25 +292,78 @@ class OpenAIEngine(Engine):
         self.served_model = self.options.served_model or config.model
         key = os.environ.get(self.options.api_key_env) if self.options.api_key_env else None
         self._headers = {"Authorization": f"Bearer {key}"} if key else {}
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="openai-engine", daemon=True)
-        self._thread.start()
-        self._clients: dict[str, httpx.AsyncClient] = {}
+        self._endpoints: list[_Endpoint] = []
+        self._pool: _SlotPool | None = None  # made on the engine's loop (astart)
         self.stats = {"requests": 0, "retries": 0, "errors": 0}
 
+    def default_in_flight(self) -> int:
+        """Twice the slots (endpoints x ``concurrency``): one request answering in each slot and one
+        encoded and waiting to take it when it frees."""
+        return 2 * len(self.options.endpoints) * self.options.concurrency
+
+    # ------------------------------------------------------------------ the loop's resources
+    async def astart(self) -> None:
+        n = self.options.concurrency
+        limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+        # httpx's connect/read/write/pool timeouts are each at most the request's deadline (_post)
+        self._endpoints = [
+            _Endpoint(
+                url,
+                httpx.AsyncClient(
+                    base_url=url, headers=self._headers, timeout=self.options.timeout_s, limits=limits
+                ),
+                i,
+            )
+            for i, url in enumerate(self.options.endpoints)
+        ]
+        self._pool = _SlotPool.over(self._endpoints, n, self.options.backoff_s)
+
+    async def aclose(self) -> None:
+        for endpoint in self._endpoints:
+            await endpoint.client.aclose()
+        self._endpoints, self._pool = [], None
+
     # ------------------------------------------------------------------ requests
-    def _client(self, endpoint: str) -> httpx.AsyncClient:
-        client = self._clients.get(endpoint)
-        if client is None:
-            limits = httpx.Limits(
-                max_connections=self.options.concurrency, max_keepalive_connections=self.options.concurrency
-            )
-            # httpx's connect/read/write/pool timeouts are each at most the request's deadline (_post)
-            client = httpx.AsyncClient(
-                base_url=endpoint, headers=self._headers, timeout=self.options.timeout_s, limits=limits
-            )
-            self._clients[endpoint] = client
-        return client
+    async def agenerate(self, request: GenerationRequest) -> GenerationResult:
+        """One request, tried on a free slot and again after each transport failure, up to
+        ``max_retries`` times; every failure comes back as the result's ``error``."""
+        try:  # JPEG/PNG encoding is CPU work: off the loop, which serves every other request
+            body = await asyncio.to_thread(self._body, request)
+        except EngineError as exc:
+            return self._failed(request, str(exc))
+        tries = 0
+        while True:
+            tries += 1
+            try:
+                data, latency = await self._try(body)
+            except _Transient as exc:
+                if tries > self.options.max_retries:
+                    return self._failed(request, f"{exc} (after {tries} tries)")
+                self.stats["retries"] += 1
+                continue
+            except EngineError as exc:  # a client error: the same request would fail again
+                return self._failed(request, str(exc))
+            self.stats["requests"] += 1
+            return self._result(request, data, latency)
+
+    async def _try(self, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
+        """One try on the best free slot, given back however the try ends (cancelled too)."""
+        assert self._pool is not None, "astart runs before any request"
+        slot = await self._pool.acquire()
+        healthy: bool | None = None  # a client error or a cancellation says nothing of the endpoint
+        try:
+            answer = await self._post(slot.endpoint, body)
+            healthy = True
+            return answer
+        except _Transient:
+            healthy = False
+            raise
+        finally:
+            self._pool.release(slot, healthy)
+
+    def _failed(self, request: GenerationRequest, error: str) -> GenerationResult:
+        self.stats["errors"] += 1
+        return GenerationResult(request.request_id, None, error=error)
 
     def _body(self, request: GenerationRequest) -> dict[str, Any]:
         s = request.sampling
@@ -216,31 +383,32 @@ class OpenAIEngine(Engine):
             }
         return body
 
-    async def _post(self, endpoint: str, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    async def _post(self, endpoint: _Endpoint, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
         """One try: the completion and its latency; the whole exchange within ``timeout_s``."""
         t0 = time.perf_counter()
         timeout_s = self.options.timeout_s
+        where = redact(endpoint.url)
         try:
             async with asyncio.timeout(timeout_s):  # not reset by each byte, as httpx's are
-                response = await self._client(endpoint).post("/chat/completions", json=body)
+                response = await endpoint.client.post("/chat/completions", json=body)
         except TimeoutError:
             raise _Transient(
-                f"{redact(endpoint)}: Timeout: no complete answer within timeout_s={timeout_s:g} s"
+                f"{where}: Timeout: no complete answer within timeout_s={timeout_s:g} s"
             ) from None
         except (httpx.TransportError, httpx.TimeoutException) as exc:
-            raise _Transient(f"{redact(endpoint)}: {type(exc).__name__}: {exc}") from None
+            raise _Transient(f"{where}: {type(exc).__name__}: {exc}") from None
         latency = time.perf_counter() - t0
         if response.status_code in RETRY_STATUS:
-            raise _Transient(f"{redact(endpoint)}: HTTP {response.status_code}")
+            raise _Transient(f"{where}: HTTP {response.status_code}")
         if response.status_code >= 400:
-            raise EngineError(f"{redact(endpoint)}: HTTP {response.status_code}: {response.text[:300]}")
+            raise EngineError(f"{where}: HTTP {response.status_code}: {response.text[:300]}")
         try:
             data = response.json()
             choice = data["choices"][0]
             _ = choice["message"]
         except (ValueError, KeyError, IndexError, TypeError):
             raise _Transient(
-                f"{redact(endpoint)}: the response is not a chat completion: {response.text[:120]!r}"
+                f"{where}: the response is not a chat completion: {response.text[:120]!r}"
             ) from None
         return data, latency
 
@@ -256,76 +424,6 @@ class OpenAIEngine(Engine):
             latency_s=latency,
         )
 
-    async def _run_chunk(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
-        queue: asyncio.Queue[tuple[int, int]] = asyncio.Queue()
-        for i in range(len(requests)):
-            queue.put_nowait((i, 0))
-        results: dict[int, GenerationResult] = {}
-        bodies = [self._body(r) for r in requests]
-        remaining = [len(requests)]
-        done = asyncio.Event()
-        if not requests:
-            return []
-
-        def finish(index: int, result: GenerationResult) -> None:
-            results[index] = result
-            remaining[0] -= 1
-            if remaining[0] == 0:
-                done.set()
-
-        async def worker(endpoint: str) -> None:
-            failures = 0
-            while not done.is_set():
-                try:
-                    index, tries = await asyncio.wait_for(queue.get(), timeout=0.2)
-                except TimeoutError:
-                    continue
-                request = requests[index]
-                try:
-                    data, latency = await self._post(endpoint, bodies[index])
-                    failures = 0
-                    self.stats["requests"] += 1
-                    finish(index, self._result(request, data, latency))
-                except _Transient as exc:
-                    failures += 1
-                    if tries >= self.options.max_retries:
-                        self.stats["errors"] += 1
-                        finish(
-                            index,
-                            GenerationResult(
-                                request.request_id, None, error=f"{exc} (after {tries + 1} tries)"
-                            ),
-                        )
-                    else:
-                        self.stats["retries"] += 1
-                        queue.put_nowait((index, tries + 1))
-                        delay = min(30.0, self.options.backoff_s * 2 ** (failures - 1))
-                        await asyncio.sleep(delay * (0.5 + random.random() / 2))
-                except EngineError as exc:
-                    self.stats["errors"] += 1
-                    finish(index, GenerationResult(request.request_id, None, error=str(exc)))
-
-        workers = [
-            asyncio.create_task(worker(endpoint))
-            for endpoint in self.options.endpoints
-            for _ in range(self.options.concurrency)
-        ]
-        try:
-            await done.wait()
-        finally:
-            for w in workers:
-                w.cancel()
-            await asyncio.gather(*workers, return_exceptions=True)
-        return [results[i] for i in range(len(requests))]
-
-    def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
-        future = asyncio.run_coroutine_threadsafe(self._run_chunk(list(requests)), self._loop)
-        try:
-            return future.result()
-        except KeyboardInterrupt:
-            future.cancel()
-            raise
-
     # ------------------------------------------------------------------ provenance
     def info(self) -> dict[str, Any]:
         return {
@@ -334,13 +432,3 @@ class OpenAIEngine(Engine):
             "concurrency_per_endpoint": self.options.concurrency,
             "versions": {"httpx": metadata.version("httpx")},
         }
-
-    def close(self) -> None:
-        async def _close() -> None:
-            for client in self._clients.values():
-                await client.aclose()
-
-        if self._loop.is_running():
-            asyncio.run_coroutine_threadsafe(_close(), self._loop).result(timeout=10)
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(timeout=10)
