@@ -326,7 +326,7 @@ def test_a_dead_endpoint_stops_the_run_and_the_next_run_resumes(
         sampling=SamplingParams(max_tokens=24),
     )
     try:
-        with pytest.raises(EngineError, match="every request of a chunk"):
+        with pytest.raises(EngineError, match="requests in a row failed in the engine"):
             run(RunConfig(**cfg, engine_options={"endpoint": dead.url, "max_retries": "1"}))
     finally:
         dead.close()
