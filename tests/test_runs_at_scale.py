@@ -115,7 +115,9 @@ def test_kill_9_at_random_points_then_resume(larger_dataset, tmp_path, scripted_
 
 def test_ctrl_c_drains_flushes_and_exits_130(larger_dataset, tmp_path, scripted_site):
     store = tmp_path / "store"
-    args = cli(store, larger_dataset, "--engine-opt", "delay_s=0.25", "--max-in-flight", "3", "--workers", "1")
+    args = cli(
+        store, larger_dataset, "--engine-opt", "delay_s=0.25", "--max-in-flight", "3", "--workers", "1"
+    )
     proc = subprocess.Popen(
         args,
         env=env_with(scripted_site),
