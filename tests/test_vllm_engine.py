@@ -4,7 +4,7 @@ Two kinds of tests:
 
 - Unit tests that run in the main environment without vLLM: option and preset resolution, message
   and sampling conversion, the xgrammar grammar fix, and the engine's generate/close logic against
-  a small fake ``vllm`` module (``fake_vllm``).
+  a small fake ``vllm`` package (``fake_vllm``) whose ``AsyncLLM`` finishes requests out of order.
 - ``vllm_cpu`` integration tests: the real engine on the tiny random Qwen2.5-VL. They are skipped
   unless ``vllm`` is importable, i.e. they run in the environment ``.ci/vllm_cpu.sh`` builds
   around the community ``vllm-cpu`` package (or on a GPU machine with ``poutine-label[vllm]``).
@@ -12,12 +12,14 @@ Two kinds of tests:
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import importlib.util
 import json
 import os
 import subprocess
 import sys
+import threading
 import types
 from pathlib import Path
 from typing import Any
@@ -38,6 +40,7 @@ from poutine_label.plugins import (
 from poutine_label.plugins.engines.vllm_engine import (
     PRESETS,
     QWEN_IMAGE_SIZE,
+    VLLM_DEFAULT_MAX_NUM_SEQS,
     VllmEngine,
     VllmOptions,
     checkpoint_image_size,
@@ -168,6 +171,7 @@ def test_llm_kwargs() -> None:
     assert limited["limit_mm_per_prompt"] == {"image": 9, "video": 0}
     assert limited["structured_outputs_config"]["backend"] == "guidance"
     assert "mm_processor_kwargs" not in limited and "tensor_parallel_size" not in limited
+    assert VllmOptions.parse({"load_format": "dummy"}).llm_kwargs("m", 1)["load_format"] == "dummy"
 
 
 def test_one_pixel_bound_is_completed_from_the_checkpoint(tiny_model_dir: Path) -> None:
@@ -277,53 +281,116 @@ class _FakeClientError(Exception):
     pass
 
 
-class _FakeLLM:
-    instances: list[_FakeLLM] = []  # noqa: RUF012
+class _FakeDeadError(Exception):
+    pass
 
-    def __init__(self, **kwargs: Any) -> None:
+
+class _FakeGenerateError(Exception):
+    pass
+
+
+class _FakeRenderer:
+    """The renderer surface the engine uses: chat tokenization params and ``render_chat_async``."""
+
+    def __init__(self, llm: _FakeAsyncLLM) -> None:
+        self.llm = llm
+        self.default_chat_tok_params = types.SimpleNamespace(
+            with_kwargs=lambda **kw: types.SimpleNamespace(**kw)
+        )
+
+    async def render_chat_async(self, conversations: list[Any], chat_params: Any, tok_params: Any):
+        assert vars(tok_params) == {"add_special_tokens": False}
+        assert chat_params.chat_template_kwargs["add_generation_prompt"] is True
+        (conversation,) = conversations
+        images = sum(p["type"] == "image_pil" for m in conversation for p in m["content"])
+        limit = self.llm.kwargs["limit_mm_per_prompt"]["image"]
+        if images > limit:
+            raise _FakeClientError(f"At most {limit} image(s) may be provided in one prompt.")
+        text = "".join(p.get("text", "") for m in conversation for p in m["content"] if p["type"] == "text")
+        return conversations, [
+            {"type": "token", "text": text, "images": images, "conversation": conversation}
+        ]
+
+
+class _FakeAsyncLLM:
+    """``AsyncLLM`` as the engine drives it: one coroutine per request, finishing out of order."""
+
+    instances: list[_FakeAsyncLLM] = []  # noqa: RUF012
+
+    def __init__(self, kwargs: dict[str, Any], usage_context: Any) -> None:
         self.kwargs = kwargs
-        self.calls: list[tuple[list[Any], list[Any]]] = []
+        self.usage_context = usage_context
+        self.calls: list[tuple[dict[str, Any], Any, str]] = []
+        self.finished: list[str] = []
+        self.release = threading.Event()
+        self.errored = False
         self.shut_down = False
-        self.llm_engine = types.SimpleNamespace(engine_core=types.SimpleNamespace(shutdown=self._shutdown))
-        _FakeLLM.instances.append(self)
+        self.renderer = _FakeRenderer(self)
+        _FakeAsyncLLM.instances.append(self)
 
-    def _shutdown(self) -> None:
+    @classmethod
+    def from_engine_args(cls, args: Any, usage_context: Any = None) -> _FakeAsyncLLM:
+        return cls(vars(args), usage_context)
+
+    def shutdown(self) -> None:
         self.shut_down = True
 
-    def chat(self, conversations: list[Any], params: list[Any], use_tqdm: bool = True) -> list[Any]:
-        assert use_tqdm is False
-        self.calls.append((conversations, params))
-        outputs = []
-        for conversation in conversations:
-            text = "".join(
-                p.get("text", "") for m in conversation for p in m["content"] if p["type"] == "text"
-            )
-            if "REJECT" in text:
-                raise _FakeClientError("At most 1 image(s) may be provided in one prompt.")
-            if "CRASH" in text:
-                raise RuntimeError("CUDA error: an illegal memory access was encountered")
-            images = sum(p["type"] == "image_pil" for m in conversation for p in m["content"])
-            answer = _answer_json(f"{images} image(s)")
-            completion = types.SimpleNamespace(text=answer, token_ids=[1] * 30, finish_reason="stop")
-            outputs.append(types.SimpleNamespace(prompt_token_ids=[0] * (10 + images), outputs=[completion]))
-        return outputs
+    async def generate(self, prompt: dict[str, Any], params: Any, request_id: str):
+        self.calls.append((prompt, params, request_id))
+        if "CRASH" in prompt["text"]:
+            self.errored = True
+            raise _FakeDeadError("EngineCore encountered an issue.")
+        if "WRAPPED" in prompt["text"]:
+            raise _FakeGenerateError() from ValueError("the grammar does not compile")
+        if "HOLD" in prompt["text"]:
+            while not self.release.is_set():  # decoding until the test lets it finish
+                await asyncio.sleep(0.001)
+        await asyncio.sleep(0)
+        images = prompt["images"]
+        completion = types.SimpleNamespace(
+            text=_answer_json(f"{images} image(s)"), token_ids=[1] * 30, finish_reason="stop"
+        )
+        self.finished.append(request_id)
+        yield types.SimpleNamespace(prompt_token_ids=[0] * (10 + images), outputs=[completion], finished=True)
 
 
 @pytest.fixture
 def fake_vllm(monkeypatch: pytest.MonkeyPatch):
-    """A minimal ``vllm`` package: LLM, SamplingParams, StructuredOutputsParams, VLLMClientError."""
-    vllm = types.ModuleType("vllm")
-    vllm.__version__ = "0.33.0-fake"
-    vllm.LLM = _FakeLLM
-    vllm.SamplingParams = lambda **kw: types.SimpleNamespace(**kw)
-    exceptions = types.ModuleType("vllm.exceptions")
-    exceptions.VLLMClientError = _FakeClientError
-    sampling = types.ModuleType("vllm.sampling_params")
-    sampling.StructuredOutputsParams = lambda **kw: types.SimpleNamespace(**kw)
-    for name, module in (("vllm", vllm), ("vllm.exceptions", exceptions), ("vllm.sampling_params", sampling)):
+    """A minimal ``vllm`` package with the names :func:`import_vllm` takes."""
+    names = {
+        "vllm": {"__version__": "0.33.0-fake"},
+        "vllm.config": {"StructuredOutputsConfig": lambda **kw: dict(kw)},
+        "vllm.engine": {},
+        "vllm.engine.arg_utils": {"AsyncEngineArgs": lambda **kw: types.SimpleNamespace(**kw)},
+        "vllm.exceptions": {"VLLMClientError": _FakeClientError},
+        "vllm.renderers": {"ChatParams": lambda **kw: types.SimpleNamespace(**kw)},
+        "vllm.sampling_params": {
+            "RequestOutputKind": types.SimpleNamespace(FINAL_ONLY="final-only"),
+            "SamplingParams": lambda **kw: types.SimpleNamespace(**kw),
+            "StructuredOutputsParams": lambda **kw: types.SimpleNamespace(**kw),
+        },
+        "vllm.usage": {},
+        "vllm.usage.usage_lib": {"UsageContext": types.SimpleNamespace(LLM_CLASS="llm-class")},
+        "vllm.v1": {},
+        "vllm.v1.engine": {},
+        "vllm.v1.engine.async_llm": {"AsyncLLM": _FakeAsyncLLM},
+        "vllm.v1.engine.exceptions": {
+            "EngineDeadError": _FakeDeadError,
+            "EngineGenerateError": _FakeGenerateError,
+        },
+    }
+    for name, attributes in names.items():
+        module = types.ModuleType(name)
+        module.__path__ = []  # a package: its submodules import
+        module.__dict__.update(attributes)
         monkeypatch.setitem(sys.modules, name, module)
-    _FakeLLM.instances.clear()
-    return _FakeLLM
+    _FakeAsyncLLM.instances.clear()
+    return _FakeAsyncLLM
+
+
+def _with_text(request: GenerationRequest, text: str) -> GenerationRequest:
+    request.messages[1]["content"].append({"type": "text", "text": text})
+    return request
 
 
 def test_missing_vllm_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -331,6 +398,12 @@ def test_missing_vllm_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(MissingExtraError) as info:
         VllmEngine(EngineConfig("some/model"))
     assert info.value.extra == "vllm" and info.value.hint == "pip install 'poutine-label[vllm]'"
+
+
+def test_a_vllm_without_the_async_engine_is_named(fake_vllm, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "vllm.v1.engine.async_llm", None)
+    with pytest.raises(EngineError, match=r"this vLLM \(0.33.0-fake\) lacks the API"):
+        VllmEngine(EngineConfig("some/model"))
 
 
 def test_registered_as_the_vllm_engine() -> None:
@@ -346,6 +419,12 @@ def test_model_comes_from_the_preset_unless_given(fake_vllm) -> None:
         VllmEngine(EngineConfig(""))
 
 
+def test_in_flight_default_is_twice_the_batch(fake_vllm) -> None:
+    assert VllmEngine(EngineConfig("m", {"max_num_seqs": "8"})).default_in_flight() == 16
+    assert VllmEngine(EngineConfig("", {"preset": "72b-awq-1x80gb"})).default_in_flight() == 64
+    assert VllmEngine(EngineConfig("m")).default_in_flight() == 2 * VLLM_DEFAULT_MAX_NUM_SEQS
+
+
 def test_one_engine_sized_by_the_first_chunk(fake_vllm, tmp_path: Path) -> None:
     (tmp_path / "config.json").write_text("{}")
     engine = VllmEngine(EngineConfig(str(tmp_path), {"max_model_len": "4096"}))
@@ -353,20 +432,26 @@ def test_one_engine_sized_by_the_first_chunk(fake_vllm, tmp_path: Path) -> None:
     assert info["model"] == str(tmp_path) and info["revision"].startswith("b2:")
     assert info["versions"]["vllm"] == "0.33.0-fake" and not fake_vllm.instances  # built lazily
 
-    first = [_request(0, [(56, 56), (56, 56), (84, 56)]), _request(1, [(56, 56)])]
+    first = [_request(0, [(56, 56)]), _request(1, [(56, 56), (56, 56), (84, 56)])]
     results = engine.generate(first)
     assert [r.request_id for r in results] == ["req-0", "req-1"]
-    assert [json.loads(r.text)["explanation"] for r in results] == ["3 image(s)", "1 image(s)"]
-    assert [r.prompt_tokens for r in results] == [13, 11] and results[0].completion_tokens == 30
+    assert [json.loads(r.text)["explanation"] for r in results] == ["1 image(s)", "3 image(s)"]
+    assert [r.prompt_tokens for r in results] == [11, 13] and results[0].completion_tokens == 30
     engine.generate([_request(2, [(56, 56)])])
 
     (llm,) = fake_vllm.instances
-    assert llm.kwargs["limit_mm_per_prompt"] == {"image": 3, "video": 0}
+    assert llm.usage_context == "llm-class" and llm.kwargs["disable_log_stats"] is True
+    assert llm.kwargs["limit_mm_per_prompt"] == {"image": 3, "video": 0}  # the chunk's most
     assert llm.kwargs["structured_outputs_config"] == {"backend": "xgrammar", "disable_any_whitespace": True}
-    conversations, params = llm.calls[0]
-    assert conversations[0][0]["role"] == "system" and conversations[0][0]["content"][0]["text"] == SYSTEM
-    assert params[0].max_tokens == answer_token_budget() and params[0].temperature == 0.0
-    constraint = params[0].structured_outputs
+    assert llm.kwargs["max_model_len"] == 4096
+    prompt, params, _ = llm.calls[0]
+    conversation = prompt["conversation"]
+    assert conversation[0]["role"] == "system" and conversation[0]["content"][0]["text"] == SYSTEM
+    assert params.max_tokens == answer_token_budget() and params.temperature == 0.0
+    assert params.output_kind == "final-only"
+    assert sorted(rid.split("#")[0] for _, _, rid in llm.calls) == ["req-0", "req-1", "req-2"]
+    assert len({rid for _, _, rid in llm.calls}) == 3
+    constraint = params.structured_outputs
     if importlib.util.find_spec("xgrammar") is not None:
         assert vars(constraint) == {"grammar": xgrammar_json_grammar(SCHEMA)}
     else:
@@ -380,39 +465,46 @@ def test_one_engine_sized_by_the_first_chunk(fake_vllm, tmp_path: Path) -> None:
 def test_guidance_backend_gets_the_json_schema(fake_vllm) -> None:
     engine = VllmEngine(EngineConfig("m", {"structured_backend": "guidance"}))
     engine.generate([_request(0, [(56, 56)])])
-    (params,) = fake_vllm.instances[0].calls[0][1]
+    (_, params, _) = fake_vllm.instances[0].calls[0]
     assert json.loads(params.structured_outputs.json) == SCHEMA
+    engine.close()
 
 
 def test_a_rejected_request_fails_alone(fake_vllm) -> None:
-    engine = VllmEngine(EngineConfig("m"))
+    engine = VllmEngine(EngineConfig("m", {"limit_images": "1"}))
     requests = [_request(i, [(56, 56)]) for i in range(3)]
-    requests[1].messages[1]["content"].append({"type": "text", "text": "REJECT"})
+    requests[1] = _request(1, [(56, 56), (56, 56)])  # over limit_images
     no_pixels = _request(3, [(56, 56)])
     no_pixels.messages[1]["content"][1]["image"] = None
-    results = engine.generate([*requests, no_pixels])
-    assert [r.error is None for r in results] == [True, False, True, False]
+    wrapped = _with_text(_request(4, [(56, 56)]), "WRAPPED")
+    results = engine.generate([*requests, no_pixels, wrapped])
+    assert [r.error is None for r in results] == [True, False, True, False, False]
     assert "limit_images" in results[1].error and "no decoded image" in results[3].error
+    assert "ValueError: the grammar does not compile" in results[4].error
     assert validate_answer(results[0].text, results[0].finish_reason).ok
+    engine.close()
 
 
 def test_an_engine_failure_is_an_engine_error(fake_vllm) -> None:
     engine = VllmEngine(EngineConfig("m"))
-    request = _request(0, [(56, 56)])
-    request.messages[1]["content"].append({"type": "text", "text": "CRASH"})
-    with pytest.raises(EngineError, match="illegal memory access"):
-        engine.generate([request, _request(1, [(56, 56)])])
+    crash = _with_text(_request(0, [(56, 56)]), "CRASH")
+    with pytest.raises(EngineError, match=r"req-0.*EngineCore encountered an issue"):
+        engine.generate([crash, _request(1, [(56, 56)])])
+    engine.close()
 
 
 def test_a_failed_start_is_an_engine_error(fake_vllm, monkeypatch: pytest.MonkeyPatch) -> None:
-    def refuse(**kwargs: Any) -> None:
+    def refuse(args: Any, usage_context: Any = None) -> None:
         raise ValueError("tensor_parallel_size (8) exceeds the number of GPUs (1)")
 
-    monkeypatch.setattr(sys.modules["vllm"], "LLM", refuse)
+    monkeypatch.setattr(_FakeAsyncLLM, "from_engine_args", refuse)
     engine = VllmEngine(EngineConfig("m", {"tensor_parallel_size": "8"}))
     with pytest.raises(EngineError, match="could not start") as info:
         engine.generate([_request(0, [(56, 56)])])
     assert "tensor_parallel_size" in info.value.hint
+    with pytest.raises(EngineError, match="could not start"):  # not retried for every request
+        engine.generate([_request(1, [(56, 56)])])
+    engine.close()
 
 
 def test_answer_policy_over_the_fake_engine(fake_vllm) -> None:
@@ -420,6 +512,36 @@ def test_answer_policy_over_the_fake_engine(fake_vllm) -> None:
     answers = answer_requests(engine, [_request(i, [(56, 56)] * (i + 1)) for i in range(3)], RetryPolicy())
     assert all(a.ok and a.attempts == 1 for a in answers)
     assert [a.annotation.explanation for a in answers] == ["1 image(s)", "2 image(s)", "3 image(s)"]
+    engine.close()
+
+
+def test_the_stream_hands_over_each_result_as_it_finishes(fake_vllm) -> None:
+    """More requests than max_num_seqs through ``stream``: results come back while a slow one is
+    still decoding (no chunk barrier), and a rejected one fails alone."""
+    engine = VllmEngine(EngineConfig("m", {"max_num_seqs": "2", "limit_images": "1"}))
+    requests = [_request(i, [(56, 56)]) for i in range(6)]
+    _with_text(requests[0], "HOLD")
+    requests.append(_request(6, [(56, 56), (56, 56)]))  # over limit_images
+    stream = engine.stream(engine.default_in_flight())
+    try:
+        for request in requests:
+            stream.submit(request)
+        early: dict[str, GenerationResult] = {}
+        while len(early) < len(requests) - 1:
+            early.update((r.request_id, r) for r in stream.collect(5.0))
+        assert "req-0" not in early and stream.in_flight == 1
+        (llm,) = fake_vllm.instances
+        llm.release.set()
+        late = stream.collect(5.0)
+    finally:
+        stream.close()
+    assert [r.request_id for r in late] == ["req-0"] and late[0].error is None
+    assert sorted(early) == [f"req-{i}" for i in range(1, 7)]
+    assert "limit_images" in early["req-6"].error
+    assert all(early[f"req-{i}"].error is None for i in range(1, 6))
+    assert llm.finished[-1].startswith("req-0#")
+    engine.close()
+    assert llm.shut_down
 
 
 # ============================================================================ vllm-cpu integration
@@ -538,3 +660,36 @@ def test_vllm_cpu_rejected_request_fails_alone(cpu_engine: VllmEngine) -> None:
     results = cpu_engine.generate([ok, too_many, dataclasses.replace(ok, request_id="again")])
     assert results[0].error is None and results[2].error is None
     assert results[1].text is None and "limit_images" in results[1].error
+
+
+@pytest.mark.vllm_cpu
+@requires_vllm
+def test_vllm_cpu_streams_more_requests_than_max_num_seqs(cpu_engine: VllmEngine) -> None:
+    """Through ``stream``: 14 requests on 8 sequence slots, results collected as each finishes (short
+    answers first), and the bad ones (too many images, a schema vLLM cannot compile) fail alone."""
+    requests = [
+        _request(i, [(56 + 28 * (i % 3), 56)], max_tokens=4 if i < 4 else 96)
+        for i in range(12)  # max_num_seqs=8
+    ]
+    requests.append(_request(12, [(56, 56)] * 3))  # limit_images=2
+    bad_schema = {"type": "object", "properties": {"a": {"type": "no-such-type"}}, "required": ["a"]}
+    requests.append(dataclasses.replace(_request(13, [(56, 56)]), json_schema=bad_schema))
+    assert cpu_engine.default_in_flight() == 16
+    stream = cpu_engine.stream(cpu_engine.default_in_flight())
+    batches: list[list[GenerationResult]] = []
+    try:
+        for request in requests:
+            stream.submit(request)
+        while stream.in_flight:
+            batches.append(stream.collect(120.0))
+    finally:
+        stream.close()
+    results = {r.request_id: r for batch in batches for r in batch}
+    assert sorted(results) == sorted(r.request_id for r in requests)
+    assert len([b for b in batches if b]) > 1, [[r.request_id for r in b] for b in batches]
+    assert "limit_images" in results["req-12"].error and results["req-13"].error
+    for request in requests[:12]:
+        result = results[request.request_id]
+        assert result.error is None and 0 < result.completion_tokens <= request.sampling.max_tokens
+    order = [r.request_id for batch in batches for r in batch]
+    assert max(order.index(f"req-{i}") for i in range(4)) < max(order.index(f"req-{i}") for i in range(4, 12))
