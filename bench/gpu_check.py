@@ -26,8 +26,8 @@ What it measures, as JSON lines on stdout (``event``: ``env``, ``model``, ``warm
 * ``engine_slot_occupancy`` (in ``run`` and ``baseline``): busy slot-seconds / (N x wall seconds)
   after the engine is up, N the engine's sequence slots (transformers: ``batch_size``; vllm:
   ``max_num_seqs``). A request holds a slot from the moment the engine has it to its result
-  (transformers: its ``generate`` call; vllm: submitted to the stream until collected), at most N
-  at a time (more wait in vLLM's queue). 1.0: no slot ever idle, e.g. waiting for a chunk's slowest
+  (transformers: its ``generate`` call; vllm: its ``agenerate`` coroutine), at most N at a time
+  (more wait in vLLM's queue). 1.0: no slot ever idle, e.g. waiting for a chunk's slowest
   answer or for the pipeline to prepare the next frame.
 * ``baseline``: the same prepared requests (same prompts, same greedy sampling, so the same tokens)
   sent straight to a fresh engine in chunks, without reader, validation or store: the best the
@@ -251,6 +251,7 @@ def build_model(
         vision_end_token_id=tiny.vision_end_token_id,
         tie_word_embeddings=False,
     )
+    config.architectures = ["Qwen2_5_VLForConditionalGeneration"]  # vLLM picks its model class by it
     config.save_pretrained(folder)  # the engine reads config.json
     if not weights:
         summary = {k: v for k, v in text.items() if k != "rope_parameters"}
@@ -347,37 +348,14 @@ class SlotMeter:
         return round(self.busy_slot_s(slots, since) / max(slots * wall, 1e-9), 4)
 
 
-class MeteredStream:
-    """An engine stream that tells a :class:`SlotMeter` what it submits and hands back."""
-
-    def __init__(self, inner: Any, meter: SlotMeter) -> None:
-        self.inner = inner
-        self.meter = meter
-
-    @property
-    def in_flight(self) -> int:
-        return self.inner.in_flight
-
-    def submit(self, request: Any) -> None:
-        self.meter.hold()
-        self.inner.submit(request)
-
-    def collect(self, timeout: float | None = None, *, flush: bool = False) -> list[Any]:
-        results = self.inner.collect(timeout, flush=flush)
-        if results:
-            self.meter.release(len(results))
-        return results
-
-    def close(self) -> None:
-        self.inner.close()
-
-
 @contextlib.contextmanager
 def instrumented_vllm(timers: Timers, meter: SlotMeter) -> Iterator[None]:
-    """Times the vllm engine's start (its first ``_engine_for``) and meters its streams."""
+    """Times the vllm engine's start (its first ``_engine_for``) and meters each request from the
+    moment its coroutine runs on the engine's loop to its result (whoever drives the engine: a
+    stream or ``generate(chunk)``)."""
     from poutine_label.plugins.engines.vllm_engine import VllmEngine as VE
 
-    engine_for, stream = VE._engine_for, VE.stream
+    engine_for, agenerate = VE._engine_for, VE.agenerate
 
     def timed_engine_for(self: Any, request: Any) -> Any:
         if self._llm is not None:
@@ -389,14 +367,18 @@ def instrumented_vllm(timers: Timers, meter: SlotMeter) -> Iterator[None]:
             timers.engine_ready_at = time.perf_counter()
             timers.engine_init_s += timers.engine_ready_at - t0
 
-    def metered_stream(self: Any, max_in_flight: int) -> Any:
-        return MeteredStream(stream(self, max_in_flight), meter)
+    async def metered_agenerate(self: Any, request: Any) -> Any:
+        meter.hold()
+        try:
+            return await agenerate(self, request)
+        finally:
+            meter.release()
 
-    VE._engine_for, VE.stream = timed_engine_for, metered_stream
+    VE._engine_for, VE.agenerate = timed_engine_for, metered_agenerate
     try:
         yield
     finally:
-        VE._engine_for, VE.stream = engine_for, stream
+        VE._engine_for, VE.agenerate = engine_for, agenerate
 
 
 @contextlib.contextmanager
@@ -685,7 +667,9 @@ def main(argv: list[str] | None = None) -> int:
                 results = []
                 for start in range(0, len(requests), in_flight):
                     results.extend(engine.generate(requests[start : start + in_flight]))
-            b_wall = time.perf_counter() - t0 - timers.engine_init_s
+            b_wall = time.perf_counter() - t0
+            if vllm:  # its engine starts on the first request, inside the timed window
+                b_wall -= timers.engine_init_s
             engine.close()
             completion = sum(r.completion_tokens or 0 for r in results)
             baseline = {
