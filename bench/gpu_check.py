@@ -479,13 +479,10 @@ def shares(wall: float, timers: Timers) -> dict[str, Any]:
 
 
 def run_config(in_flight: int, **fields: Any) -> Any:
-    """A ``RunConfig`` whose in-flight bound is ``in_flight`` (``max_in_flight``; ``chunk_size`` on
-    the chunked runner before streaming)."""
+    """A ``RunConfig`` whose in-flight bound is ``in_flight``."""
     from poutine_label.pipeline import RunConfig
 
-    names = {f.name for f in dataclasses.fields(RunConfig)}
-    fields["max_in_flight" if "max_in_flight" in names else "chunk_size"] = in_flight
-    return RunConfig(**fields)
+    return RunConfig(max_in_flight=in_flight, **fields)
 
 
 def stream_all(engine: Any, requests: list[Any], bound: int) -> list[Any]:
