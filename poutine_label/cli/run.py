@@ -129,6 +129,30 @@ def run_command(
     queue_size: Annotated[
         int, typer.Option("--queue-size", min=1, help="prepared frames buffered ahead")
     ] = 64,
+    executor: Annotated[
+        str, typer.Option("--executor", help="local (this process and --workers) or ray (a Ray cluster)")
+    ] = "local",
+    ray_address: Annotated[
+        str | None,
+        typer.Option("--ray-address", help="ray: cluster address (default: RAY_ADDRESS, else a local one)"),
+    ] = None,
+    engine_actors: Annotated[
+        int, typer.Option("--engine-actors", min=1, help="ray: engine replicas (actors)")
+    ] = 1,
+    ray_partitions: Annotated[
+        int | None,
+        typer.Option("--ray-partitions", min=1, help="ray: reader tasks over the scenarios (default: CPUs)"),
+    ] = None,
+    ray_batch_size: Annotated[
+        int | None,
+        typer.Option(
+            "--ray-batch-size", min=1, help="ray: frames per engine-actor batch (default: --max-in-flight, else 64)"
+        ),
+    ] = None,
+    gpus_per_actor: Annotated[
+        float | None,
+        typer.Option("--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"),
+    ] = None,
     flush_rows: Annotated[int, typer.Option("--flush-rows", min=1, help="write a part every N rows")] = 256,
     flush_seconds: Annotated[
         float, typer.Option("--flush-seconds", min=0.1, help="... or every T seconds")
@@ -199,7 +223,15 @@ def run_command(
         queue_size=queue_size,
         flush_rows=flush_rows,
         flush_seconds=flush_seconds,
+        executor=executor,
+        ray_address=ray_address,
+        engine_actors=engine_actors,
+        ray_partitions=ray_partitions,
+        ray_batch_size=ray_batch_size,
+        gpus_per_actor=gpus_per_actor,
     )
+    if executor not in ("local", "ray"):
+        raise ConfigError(f"--executor must be local or ray, got {executor!r}")
     if log_format not in ("auto", "rich", "text", "json"):
         raise ConfigError(f"--log-format must be auto, rich, text or json, got {log_format!r}")
     err = stderr()

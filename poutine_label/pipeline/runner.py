@@ -54,7 +54,7 @@ from typing import Any
 from poutine_label import __version__
 from poutine_label.answers import Answer, RetryPolicy
 from poutine_label.audit.flags import check_rows, prepare_redo
-from poutine_label.errors import DatasetError, EngineError, PoutineError
+from poutine_label.errors import ConfigError, DatasetError, EngineError, PoutineError
 from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
@@ -103,6 +103,13 @@ class RunConfig:
     shard: Shard = field(default_factory=Shard)
     workers: int = 0
     queue_size: int = 64
+    # run --executor ray (pipeline/ray_executor.py); the local executor ignores these
+    executor: str = "local"  # local | ray
+    ray_address: str | None = None  # None: RAY_ADDRESS, else a running local cluster, else a new one
+    engine_actors: int = 1
+    ray_partitions: int | None = None  # None: the cluster's CPUs
+    ray_batch_size: int | None = None  # None: max_in_flight, else 64
+    gpus_per_actor: float | None = None  # None: from the engine (ray_executor.engine_resources)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -128,6 +135,18 @@ class RunConfig:
             "redo": sorted(self.redo),
             "shard": {"index": self.shard.index, "count": self.shard.count},
             "workers": self.workers,
+            "executor": self.executor,
+            **(
+                {
+                    "ray_address": self.ray_address,
+                    "engine_actors": self.engine_actors,
+                    "ray_partitions": self.ray_partitions,
+                    "ray_batch_size": self.ray_batch_size,
+                    "gpus_per_actor": self.gpus_per_actor,
+                }
+                if self.executor == "ray"
+                else {}
+            ),
         }
 
 
@@ -458,5 +477,12 @@ class RunInterrupted(KeyboardInterrupt):
 
 
 def run(config: RunConfig, *, progress: ProgressCallback | None = None) -> RunReport:
-    """Run captioning as configured; see :class:`CaptionRun`."""
+    """Run captioning as configured; see :class:`CaptionRun` (``executor="ray"``:
+    :class:`~poutine_label.pipeline.ray_executor.RayCaptionRun`)."""
+    if config.executor == "ray":
+        from poutine_label.pipeline.ray_executor import RayCaptionRun
+
+        return RayCaptionRun(config, progress=progress).execute()
+    if config.executor != "local":
+        raise ConfigError(f"--executor must be local or ray, got {config.executor!r}")
     return CaptionRun(config, progress=progress).execute()

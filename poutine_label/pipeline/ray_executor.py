@@ -1,0 +1,437 @@
+"""``run --executor ray``: the local run's stages as a streaming Ray Data pipeline on a cluster.
+
+The driver (this process) holds the run's locks, reads the done set, writes the run record and
+sums the outcomes; the work happens in Ray:
+
+1. **work units**: ``P`` rows, one per partition of the scenarios (``--ray-partitions``, default
+   the cluster's CPUs; 1 with ``--limit``, which means the reader's first frames). Partition ``p``
+   owns the scenarios whose name hashes to ``p`` (the feeder's ``stable_bucket``), so a clip is
+   decoded by one task;
+2. **frames and prompts** (``flat_map``, CPU tasks that Ray re-runs when their worker dies): each
+   runs the feeder's :func:`~poutine_label.pipeline.feeder.frame_events` for its partition (reader,
+   bad input, the done-set filter, decoding, resizing, rendering) and emits one row per event.
+   Images cross the process boundary as PNG bytes: lossless, so the engine sees the local run's
+   pixels;
+3. **engine actors** (``map_batches`` with :class:`EngineActor`, ``--engine-actors`` of them, each
+   reserving the engine's GPUs, :func:`engine_resources`): each builds the engine plugin once,
+   answers its batches through the local run's :class:`AnswerStream` (answer policy, retries,
+   in-flight bound), writes frames, captions (each with its checks, in one group) and failures
+   with its own :class:`StoreWriter` into the part folder ``<run_id>-a<id>`` (two actors never
+   write the same file; the rows carry the run's id), flushes at the end of every batch and
+   returns one small outcome row per event;
+4. **the driver** iterates the outcomes: progress, the local run's :class:`RunReport`, and
+   ``runs/<run_id>.json`` naming the executor and the cluster's nodes and resources.
+
+Ray Data's streaming executor bounds the blocks queued between stages (back-pressure): no stage
+materialises the dataset, and the readers run ahead of the engines by a few blocks only.
+
+Faults. Reader tasks are re-run by Ray. An engine actor that dies is restarted and the batches it
+held are asked again (Ray Data's actor pools default to ``max_restarts=-1`` and
+``max_task_retries=-1``; an actor that dies while starting counts against
+``DataContext.max_consecutive_actor_init_deaths``): what the dead actor had not
+flushed is lost with it and written by the retry; what it had flushed is in the store, and the
+retry's writer (which reads the stored caption ids when the actor starts) drops it, while the
+``captions`` view keeps one row per caption id in any case. A killed driver releases its locks;
+the next run (either executor) resumes from the store.
+
+Stopping (Ctrl-C on the driver, best effort): the first SIGINT writes a stop marker into the store
+(``locks/stop-<run_id>``); the reader tasks stop emitting when they see it, the actors answer and
+flush what they hold, and the run ends ``interrupted`` (exit 130). A second SIGINT leaves at once:
+Ray cancels the actors, and only their unflushed batches are lost. The marker lives in the store
+because the store is the one folder every node shares.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pickle
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from PIL import Image
+
+from poutine_label.answers import Answer
+from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
+from poutine_label.frames import ReaderIssue
+from poutine_label.pipeline.answering import AnswerStream
+from poutine_label.pipeline.feeder import FeedSpec, frame_events
+from poutine_label.pipeline.jobs import Job
+from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport, _StopSignal
+from poutine_label.store import CaptionStore
+from poutine_label.store.locks import RunLocks, dead_runs, mark_crashed
+from poutine_label.store.rows import issue_row
+
+__all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
+
+STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
+DEFAULT_BATCH = 64
+
+
+def require_ray() -> Any:
+    try:
+        import ray
+        import ray.data  # noqa: F401 - the [ray] extra is ray[data]
+    except ImportError:
+        raise MissingExtraError("ray", "ray") from None
+    return ray
+
+
+# ----------------------------------------------------------------------------- events as rows
+def _pack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Copies of the messages with each PIL image as PNG bytes (``png``)."""
+    out = []
+    for message in messages:
+        content = message.get("content")
+        if not isinstance(content, list):
+            out.append(message)
+            continue
+        parts = []
+        for part in content:
+            image = part.get("image") if isinstance(part, dict) else None
+            if isinstance(image, Image.Image):
+                buffer = io.BytesIO()
+                image.save(buffer, format="PNG", compress_level=1)
+                part = {**part, "image": None, "png": buffer.getvalue()}
+            parts.append(part)
+        out.append({**message, "content": parts})
+    return out
+
+
+def _unpack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for message in messages:
+        content = message.get("content")
+        if not isinstance(content, list):
+            out.append(message)
+            continue
+        parts = []
+        for part in content:
+            if isinstance(part, dict) and "png" in part:
+                image = Image.open(io.BytesIO(part["png"]))
+                image.load()
+                part = {k: v for k, v in part.items() if k != "png"} | {"image": image}
+            parts.append(part)
+        out.append({**message, "content": parts})
+    return out
+
+
+def encode_event(event: tuple[Any, ...]) -> dict[str, Any]:
+    """A feeder event as a Ray Data row: its kind and the pickled event (images as PNG)."""
+    if event[0] == "job":
+        job: Job = event[1]
+        event = ("job", replace(job, messages=_pack_messages(job.messages)), event[2])
+    return {"kind": event[0], "payload": pickle.dumps(event, protocol=5)}
+
+
+def decode_event(payload: bytes) -> tuple[Any, ...]:
+    event = pickle.loads(payload)
+    if event[0] == "job":
+        job: Job = event[1]
+        event = ("job", replace(job, messages=_unpack_messages(job.messages)), event[2])
+    return event
+
+
+def partition_events(
+    row: dict[str, Any], *, spec: Any, partitions: int, limit: int | None, stop_path: str
+) -> Iterator[dict[str, Any]]:
+    """Stage 2: the events of one partition, until the stop marker appears (or ``limit`` jobs)."""
+    ray = require_ray()
+    feed: FeedSpec = ray.get(spec) if isinstance(spec, ray.ObjectRef) else spec
+    jobs, checked = 0, time.monotonic()
+    for event in frame_events(feed, int(row["partition"]), partitions):
+        if time.monotonic() - checked >= STOP_CHECK_S:
+            checked = time.monotonic()
+            if os.path.exists(stop_path):
+                return
+        if event[0] == "job":
+            if limit is not None and jobs >= limit:
+                return
+            jobs += 1
+        yield encode_event(event)
+
+
+# ----------------------------------------------------------------------------- engine actors
+_COUNTERS = tuple(k for k, v in RunReport("").to_json().items() if isinstance(v, int))
+
+
+def _counters(report: RunReport) -> dict[str, int]:
+    return {k: getattr(report, k) for k in _COUNTERS}
+
+
+def _delta(before: dict[str, int], report: RunReport) -> dict[str, int]:
+    return {k: v - before[k] for k, v in _counters(report).items() if v != before[k]}
+
+
+class EngineActor:
+    """Stage 3, one per ``--engine-actors``: the engine, the answer policy and a writer of its own.
+
+    The writing is the local run's (:meth:`CaptionRun._write_answer`: the caption and its checks
+    in one group, or a failure), on a :class:`CaptionRun` of the driver's run id that only writes.
+    """
+
+    def __init__(self, config: RunConfig, run_id: str) -> None:
+        self.run = CaptionRun(config, run_id=run_id)
+        self.config = config
+        self.writer_id = f"{run_id}-a{uuid.uuid4().hex[:8]}"
+        store = CaptionStore.open(config.store)
+        self.writer = store.writer(
+            self.writer_id, flush_rows=config.flush_rows, flush_seconds=config.flush_seconds
+        )
+        self.answering = AnswerStream(
+            self.run._engine_for_run,
+            max_in_flight=config.max_in_flight,
+            retry=config.retry,
+            sampling=config.sampling,
+            schema=self.run.schema,
+            on_answer=self._on_answer,
+        )
+        self._outcomes: dict[str, dict[str, Any]] = {}
+
+    def _on_answer(self, job: Job, answer: Answer) -> None:
+        before = _counters(self.run.report)
+        listed = len(self.run.report.not_stored)
+        self.run._write_answer(job, answer, self.writer)
+        outcome = self._outcomes.setdefault(job.caption_id, {"delta": {}, "not_stored": []})
+        for key, value in _delta(before, self.run.report).items():
+            outcome["delta"][key] = outcome["delta"].get(key, 0) + value
+        outcome["not_stored"] += self.run.report.not_stored[listed:]
+
+    def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
+        rows: list[dict[str, Any]] = []
+        run_id = self.run.run_id
+        for payload in batch["payload"]:
+            event = decode_event(bytes(payload))
+            kind = event[0]
+            row: dict[str, Any] = {"kind": kind, "delta": {}}
+            if kind == "issue":
+                issue: ReaderIssue = event[1]
+                row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
+                row["issue_text"] = str(issue)
+                if not self.config.strict:  # --strict: the driver stops at the first one
+                    self.writer.add("frames", issue_row(issue, self.config.dataset, run_id))
+            elif kind == "skipped":
+                self.writer.add("frames", {**event[1], "run_id": run_id})
+            elif kind == "job":
+                job: Job = event[1]
+                self.writer.add("frames", {**event[2], "run_id": run_id})
+                submitted = self.answering.submit(job)
+                row["delta"] = {"submitted": 1} if submitted else {"duplicates": 1}
+                if submitted:
+                    row["caption_id"] = job.caption_id
+            rows.append(row)
+        self.answering.drain()  # every job of the batch is answered before the batch returns
+        self.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
+        before = _counters(self.run.report)
+        listed = len(self.run.report.not_stored)
+        self.run._count_rejected(self.writer)
+        for row in rows:
+            outcome = self._outcomes.pop(row.pop("caption_id", ""), None)
+            if outcome is not None:
+                for key, value in outcome["delta"].items():
+                    row["delta"][key] = row["delta"].get(key, 0) + value
+                row["not_stored"] = outcome["not_stored"]
+        rows.append(
+            {
+                "kind": "batch",
+                "delta": _delta(before, self.run.report),
+                "not_stored": self.run.report.not_stored[listed:],
+                "engine_info": self.run._engine_info,
+                "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
+            }
+        )
+        return {"outcome": [json.dumps(r, default=str) for r in rows]}
+
+    def __del__(self) -> None:
+        try:
+            self.answering.close()
+            self.writer.close()
+            if self.run._engine is not None:
+                self.run._engine.close()
+        except Exception:  # shutting down: nothing to report to
+            pass
+
+
+# ----------------------------------------------------------------------------- resources
+def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, float]:
+    """``num_gpus`` (and ``num_cpus``) each engine actor reserves.
+
+    vllm: ``tensor_parallel_size`` GPUs (the preset's, else 1), the actor seeing them all (as
+    ``ray.data.llm`` places a single-node ``uni``/``mp`` engine: ``num_gpus = tp x pp`` on the
+    actor); transformers: one GPU for ``device=cuda``/``cuda:N``, or for ``auto`` on a cluster
+    with GPUs; other engines (openai, plugins): none. ``--gpus-per-actor`` overrides.
+    """
+    if config.gpus_per_actor is not None:
+        gpus = config.gpus_per_actor
+    elif config.engine == "vllm":
+        from poutine_label.plugins.engines.vllm_engine import VllmOptions  # imports no vllm
+
+        gpus = float(VllmOptions.parse(config.engine_options).tensor_parallel_size or 1)
+    elif config.engine == "transformers":
+        device = str(config.engine_options.get("device", "auto")).strip().lower() or "auto"
+        gpus = 1.0 if device.startswith("cuda") or (device == "auto" and cluster_gpus >= 1) else 0.0
+    else:
+        gpus = 0.0
+    return {"num_gpus": gpus, "num_cpus": 1.0}
+
+
+def cluster_info(ray: Any) -> dict[str, Any]:
+    nodes = [
+        {
+            "node_id": n.get("NodeID"),
+            "address": n.get("NodeManagerAddress"),
+            "hostname": n.get("NodeManagerHostname"),
+            "alive": n.get("Alive"),
+            "resources": n.get("Resources", {}),
+        }
+        for n in ray.nodes()
+    ]
+    return {"nodes": nodes, "resources": ray.cluster_resources()}
+
+
+def _poutine_error(exc: BaseException) -> PoutineError | None:
+    """The project error inside what Ray raised for a failed task (its ``cause`` chain)."""
+    seen: set[int] = set()
+    todo: list[BaseException | None] = [exc]
+    while todo:
+        current = todo.pop()
+        if current is None or id(current) in seen:
+            continue
+        seen.add(id(current))
+        if isinstance(current, PoutineError):
+            return current
+        todo += [getattr(current, "cause", None), current.__cause__, current.__context__]
+    return None
+
+
+# ----------------------------------------------------------------------------- the driver
+class RayCaptionRun(CaptionRun):
+    """The driver of a Ray run: locks, done set, the pipeline, the outcomes, the run record."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._cluster: dict[str, Any] = {}
+        self._actors: dict[str, dict[str, Any]] = {}
+
+    def _run_record(self, started_at: str) -> dict[str, Any]:
+        record = super()._run_record(started_at)
+        record["executor"] = "ray"
+        record["cluster"] = {**self._cluster, "engine_actors": list(self._actors.values())}
+        return record
+
+    def _connect(self, ray: Any) -> bool:
+        """Join the cluster (``--ray-address``, else ``RAY_ADDRESS``, else a local one); True when
+        this call started Ray (the run shuts it down at the end)."""
+        if ray.is_initialized():
+            return False
+        ray.init(address=self.config.ray_address, ignore_reinit_error=True, log_to_driver=True)
+        return True
+
+    def _dataset(self, ray: Any, spec: FeedSpec, stop_path: Path) -> Any:
+        cfg = self.config
+        resources = self._cluster.get("resources", {})
+        partitions = 1 if cfg.limit is not None else cfg.ray_partitions or max(1, int(resources.get("CPU", 1)))
+        context = ray.data.DataContext.get_current()
+        context.enable_progress_bars = False  # the run's own progress, fed from the actors
+        context.print_on_execution_start = False
+        units = ray.data.from_items(
+            [{"partition": p} for p in range(partitions)], override_num_blocks=partitions
+        )
+        events = units.flat_map(
+            partition_events,
+            fn_kwargs={
+                "spec": ray.put(spec),
+                "partitions": partitions,
+                "limit": cfg.limit,
+                "stop_path": str(stop_path),
+            },
+        )
+        actor = engine_resources(cfg, float(resources.get("GPU", 0)))
+        return events.map_batches(
+            EngineActor,
+            fn_constructor_kwargs={"config": cfg, "run_id": self.run_id},
+            batch_size=cfg.ray_batch_size or cfg.max_in_flight or DEFAULT_BATCH,
+            compute=ray.data.ActorPoolStrategy(size=cfg.engine_actors),
+            num_gpus=actor["num_gpus"],
+            num_cpus=actor["num_cpus"],
+            # Restarts of a dead actor and re-runs of its batches: Ray Data's defaults for an actor
+            # pool (max_restarts=-1, max_task_retries=-1; passing them through map_batches'
+            # **ray_remote_args is deprecated in Ray 2.61 and goes in 2.64).
+        )
+
+    def _take(self, outcome: dict[str, Any]) -> None:
+        report, kind = self.report, outcome["kind"]
+        if kind == "issue":
+            report.bad_input += 1
+            report.issues.append(outcome["issue_text"])
+            if self.config.strict:
+                issue = outcome["issue"]
+                raise DatasetError(
+                    issue["file"], issue["record"], issue["reason"], hint="drop --strict to skip bad input"
+                )
+        elif kind in ("skipped", "done", "job"):
+            report.frames_seen += 1
+            report.skipped += kind == "skipped"
+            report.already_done += kind == "done"
+        elif kind == "batch":
+            self._engine_info = outcome["engine_info"] or self._engine_info
+            self._actors[outcome["actor"]["writer"]] = outcome["actor"]
+        for key, value in outcome.get("delta", {}).items():
+            setattr(report, key, getattr(report, key) + value)
+        report.not_stored += outcome.get("not_stored", [])
+        self._notify()
+
+    def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
+        cfg = self.config
+        if cfg.engine_actors < 1:
+            raise ConfigError(f"--engine-actors must be at least 1, got {cfg.engine_actors}")
+        ray = require_ray()
+        started_ray = self._connect(ray)
+        self._lock_paths = locks.paths
+        self._cluster = cluster_info(ray)
+        mark_crashed(store.root, dead_runs(store.root, host=socket.gethostname()))
+        done = store.caption_ids() if "failed" in cfg.redo else store.done_ids()
+        redo = self._redo(store)
+        store.write_run(self._run_record(started_at))
+        stop_path = store.root / "locks" / f"stop-{self.run_id}"
+        stop_path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with _StopSignal() as stop:
+                dataset = self._dataset(ray, self._spec(done, redo), stop_path)
+                for row in dataset.iter_rows():
+                    self._take(json.loads(row["outcome"]))
+                    if stop.requested and not stop_path.exists():
+                        stop_path.write_text(datetime.now(UTC).isoformat(timespec="seconds") + "\n")
+                self.report.status = "interrupted" if stop.requested else "completed"
+        except KeyboardInterrupt:
+            self.report.status = "interrupted"
+            raise
+        except Exception as exc:
+            error = _poutine_error(exc)
+            self.report.status = "failed"
+            shown = error or exc
+            self.report.error = str(shown) if isinstance(shown, EngineError) else f"{type(shown).__name__}: {shown}"
+            if error is not None and error is not exc:
+                raise error from exc
+            raise
+        finally:
+            stop_path.unlink(missing_ok=True)
+            self._notify()
+            store.write_run(self._run_record(started_at))
+            if started_ray:
+                ray.shutdown()
+        if self.report.status == "interrupted":
+            raise RunInterrupted(self.report)
+        return self.report
+
+    def _redo(self, store: CaptionStore) -> dict[str, int]:
+        from poutine_label.audit.flags import prepare_redo
+
+        return prepare_redo(store) if "flagged" in self.config.redo else {}

@@ -1,0 +1,249 @@
+"""``run --executor ray`` on a real local Ray cluster: the local executor's rows, actor deaths, bad input.
+
+One Ray instance serves the module (``ray.init(num_cpus=4)``: logical CPUs, so that two engine
+actors and the reader tasks fit; the machine may have fewer cores). Ray's worker processes import
+this checkout and the test engines through ``PYTHONPATH`` in the job's runtime environment, as a
+cluster's workers import an installed poutine-label.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray")
+
+from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall  # noqa: E402
+
+from poutine_label.cli.main import app  # noqa: E402
+from poutine_label.pipeline import RunConfig, run  # noqa: E402
+from poutine_label.pipeline.ray_executor import decode_event, encode_event, engine_resources  # noqa: E402
+from poutine_label.store import CaptionStore  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+
+# An engine that, once it has answered ``block_after`` requests, writes its pid into ``pid_dir`` and
+# waits to be killed; after the test has written ``pid_dir/killed`` it answers normally (the
+# restarted actor).
+KILLABLE_SOURCE = '''
+import os
+import time
+from ray_scripted_mod import ScriptedEngine
+
+
+class KillableEngine(ScriptedEngine):
+    def __init__(self, config):
+        options = dict(config.options)
+        self.pid_dir = options.pop("pid_dir")
+        self.block_after = int(options.pop("block_after"))
+        config.options = options
+        super().__init__(config)
+
+    def generate(self, requests):
+        killed = os.path.join(self.pid_dir, "killed")
+        if self.calls >= self.block_after and not os.path.exists(killed):
+            with open(os.path.join(self.pid_dir, f"pid-{os.getpid()}"), "w") as fh:
+                fh.write(str(os.getpid()))
+            deadline = time.monotonic() + 120
+            while not os.path.exists(killed) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(30)  # killed meanwhile
+        return super().generate(requests)
+'''
+
+
+@pytest.fixture(scope="module")
+def ray_site(tmp_path_factory) -> Path:
+    site = tmp_path_factory.mktemp("ray-site")
+    install_distribution(
+        site,
+        "poutine-label-raytestplugins",
+        {
+            "poutine_label.engines": {
+                "ray-scripted": "ray_scripted_mod:ScriptedEngine",
+                "ray-killable": "ray_killable_mod:KillableEngine",
+            }
+        },
+        {"ray_scripted_mod": FAKE_ENGINE_SOURCE, "ray_killable_mod": KILLABLE_SOURCE},
+    )
+    yield site
+    uninstall(site)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(ray_site):
+    import ray
+
+    path = os.pathsep.join(p for p in (str(ray_site), str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    ray.init(
+        num_cpus=4,
+        include_dashboard=False,
+        runtime_env={"env_vars": {"PYTHONPATH": path, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}},
+        logging_level="warning",
+        log_to_driver=False,
+    )
+    yield ray
+    ray.shutdown()
+
+
+def config(dataset, store, **over) -> RunConfig:
+    base = dict(
+        dataset="frames-jsonl",
+        root=dataset.root,
+        store=store,
+        engine="ray-scripted",
+        model="scripted-model",
+        executor="ray",
+        ray_partitions=2,
+    )
+    base.update(over)
+    return RunConfig(**base)
+
+
+def captions(store: Path) -> list[tuple[str, str, str]]:
+    con = CaptionStore.open(store).connect()
+    return con.execute("SELECT frame_key, caption_id, answer_json FROM captions ORDER BY frame_key").fetchall()
+
+
+def stored(store: Path, sql: str) -> list[tuple]:
+    return CaptionStore.open(store).connect().execute(sql).fetchall()
+
+
+def test_an_event_row_carries_the_job_with_its_exact_pixels(demo_dataset):
+    from poutine_label.pipeline.feeder import FeedSpec, frame_events
+    from poutine_label.images import ImagePolicy
+    from poutine_label.plugins import ReaderOptions, SamplingParams
+
+    spec = FeedSpec(
+        "frames-jsonl", str(demo_dataset.root), ReaderOptions(), None, ImagePolicy(), SamplingParams(), "h", {}
+    )
+    event = next(e for e in frame_events(spec) if e[0] == "job")
+    row = encode_event(event)
+    assert row["kind"] == "job" and isinstance(row["payload"], bytes)
+    back = decode_event(row["payload"])
+    images = [p["image"] for m in event[1].messages for p in m["content"] if p.get("type") == "image"]
+    again = [p["image"] for m in back[1].messages for p in m["content"] if p.get("type") == "image"]
+    assert images and len(images) == len(again)
+    assert all(a.size == b.size and a.mode == b.mode and a.tobytes() == b.tobytes() for a, b in zip(images, again))
+    assert back[1].caption_id == event[1].caption_id and back[2] == event[2]
+
+
+def test_actor_resources_come_from_the_engine(demo_dataset, tmp_path):
+    def gpus(engine, options=None, cluster_gpus=0.0, **over):
+        cfg = config(demo_dataset, tmp_path, engine=engine, engine_options=options or {}, **over)
+        return engine_resources(cfg, cluster_gpus)["num_gpus"]
+
+    assert gpus("vllm") == 1
+    assert gpus("vllm", {"tensor_parallel_size": "4"}) == 4
+    assert gpus("vllm", {"preset": "72b-fp8-2xh100"}) == 2
+    assert gpus("transformers", {"device": "cpu"}, cluster_gpus=8) == 0
+    assert gpus("transformers", {}, cluster_gpus=0) == 0
+    assert gpus("transformers", {}, cluster_gpus=2) == 1
+    assert gpus("openai", cluster_gpus=2) == 0
+    assert gpus("openai", gpus_per_actor=0.5) == 0.5
+
+
+def test_ray_run_stores_the_local_runs_caption_ids_and_answers_with_the_tiny_model(
+    ray_cluster, runner, demo_dataset, tiny_model_dir, tmp_path
+):
+    def cli(store, *extra):
+        args = [
+            "run", "--dataset", "frames-jsonl", "--root", str(demo_dataset.root), "--store", str(store),
+            "--model", str(tiny_model_dir), "--engine-opt", "device=cpu", "--format", "json", *extra,
+        ]  # fmt: skip
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        return json.loads(result.stdout[result.stdout.index("{") :])
+
+    local = cli(tmp_path / "local", "--workers", "0")
+    remote = cli(tmp_path / "ray", "--executor", "ray", "--ray-partitions", "2", "--ray-batch-size", "3")
+    counted = ("frames_seen", "skipped", "submitted", "captions", "failures", "bad_input", "already_done")
+    assert {k: remote[k] for k in counted} == {k: local[k] for k in counted}
+    assert local["captions"] + local["failures"] == 6
+    for sql in (
+        "SELECT frame_key, caption_id, answer_json FROM captions ORDER BY 1",
+        "SELECT frame_key, caption_id, reason, raw_text FROM failures ORDER BY 1",
+        "SELECT frame_key, status, reason FROM frames ORDER BY 1",
+    ):
+        assert stored(tmp_path / "ray", sql) == stored(tmp_path / "local", sql), sql
+    record = next(r for r in CaptionStore.open(tmp_path / "ray").run_records() if r["run_id"] == remote["run_id"])
+    assert record["executor"] == "ray" and record["status"] == "completed"
+    assert record["cluster"]["nodes"] and record["cluster"]["resources"]["CPU"] == 4
+    assert record["cluster"]["engine_actors"][0]["pid"] != os.getpid()
+    again = cli(tmp_path / "ray", "--executor", "ray")
+    assert again["already_done"] == local["captions"] + local["failures"] and again["submitted"] == 0
+
+
+def test_killing_an_engine_actor_mid_run_loses_nothing_and_doubles_nothing(ray_cluster, larger_dataset, tmp_path):
+    pid_dir = tmp_path / "pids"
+    pid_dir.mkdir()
+    store = tmp_path / "store"
+    killed: list[int] = []
+
+    def kill_first_blocked_actor() -> None:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            pids = sorted(pid_dir.glob("pid-*"))
+            if pids:
+                pid = int(pids[0].read_text())
+                (pid_dir / "killed").write_text("1")
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_first_blocked_actor, daemon=True)
+    killer.start()
+    cfg = config(
+        larger_dataset,
+        store,
+        engine="ray-killable",
+        engine_options={"pid_dir": str(pid_dir), "block_after": "4"},
+        engine_actors=2,
+        ray_batch_size=3,
+        max_in_flight=3,
+    )
+    report = run(cfg)
+    killer.join(timeout=5)
+    assert killed, "no engine actor blocked: the kill did not happen"
+    assert report.status == "completed"
+    rows = captions(store)
+    assert len(rows) == 30 == len({r[0] for r in rows})  # one caption per frame
+    raw = stored(store, "SELECT count(*), count(DISTINCT caption_id) FROM read_parquet('" + str(store) + "/captions/*/*.parquet')")
+    assert raw[0][1] == 30  # the parts may hold a retried caption twice only if flushed before the death
+    assert stored(store, "SELECT count(*) FROM frames WHERE status = 'queued'") == [(30,)]
+    # A second run (either executor) finds every frame done.
+    again = run(config(larger_dataset, store, engine="ray-scripted"))
+    assert again.already_done == 30 and again.submitted == 0 and again.captions == 0
+    local = run(config(larger_dataset, store, engine="ray-scripted", executor="local"))
+    assert local.already_done == 30 and local.submitted == 0
+    assert len(captions(store)) == 30
+
+
+def test_bad_input_is_recorded_as_with_the_local_executor(ray_cluster, demo_dataset, tmp_path):
+    root = tmp_path / "data"
+    import shutil
+
+    shutil.copytree(demo_dataset.root, root)
+    lines = (root / "frames.jsonl").read_text().splitlines()
+    lines.insert(2, '{"scenario_id": "demo-00-straight", "frame": "not a frame"')
+    (root / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    poisoned = type(demo_dataset)(root)
+
+    local = run(config(poisoned, tmp_path / "local", executor="local"))
+    remote = run(config(poisoned, tmp_path / "ray"))
+    assert remote.bad_input == local.bad_input == 1
+    assert remote.issues == local.issues and "frames.jsonl" in remote.issues[0]
+    sql = "SELECT frame_key, source, status, reason FROM frames WHERE status = 'bad_input'"
+    assert stored(tmp_path / "ray", sql) == stored(tmp_path / "local", sql) != []
+    assert captions(tmp_path / "ray") == captions(tmp_path / "local")
+    with pytest.raises(Exception, match="frames.jsonl"):
+        run(config(poisoned, tmp_path / "strict", strict=True))
