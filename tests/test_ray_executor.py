@@ -19,12 +19,13 @@ import pytest
 
 pytest.importorskip("ray")
 
-from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall  # noqa: E402
+from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall
 
-from poutine_label.cli.main import app  # noqa: E402
-from poutine_label.pipeline import RunConfig, run  # noqa: E402
-from poutine_label.pipeline.ray_executor import decode_event, encode_event, engine_resources  # noqa: E402
-from poutine_label.store import CaptionStore  # noqa: E402
+from poutine_label.cli.main import app
+from poutine_label.errors import DatasetError
+from poutine_label.pipeline import RunConfig, RunInterrupted, run
+from poutine_label.pipeline.ray_executor import decode_event, encode_event, engine_resources
+from poutine_label.store import CaptionStore
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 # An engine that, once it has answered ``block_after`` requests, writes its pid into ``pid_dir`` and
 # waits to be killed; after the test has written ``pid_dir/killed`` it answers normally (the
 # restarted actor).
-KILLABLE_SOURCE = '''
+KILLABLE_SOURCE = """
 import os
 import time
 from ray_scripted_mod import ScriptedEngine
@@ -57,7 +58,7 @@ class KillableEngine(ScriptedEngine):
                 time.sleep(0.05)
             time.sleep(30)  # killed meanwhile
         return super().generate(requests)
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +87,9 @@ def ray_cluster(ray_site):
     ray.init(
         num_cpus=4,
         include_dashboard=False,
-        runtime_env={"env_vars": {"PYTHONPATH": path, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}},
+        runtime_env={
+            "env_vars": {"PYTHONPATH": path, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+        },
         logging_level="warning",
         log_to_driver=False,
     )
@@ -110,7 +113,9 @@ def config(dataset, store, **over) -> RunConfig:
 
 def captions(store: Path) -> list[tuple[str, str, str]]:
     con = CaptionStore.open(store).connect()
-    return con.execute("SELECT frame_key, caption_id, answer_json FROM captions ORDER BY frame_key").fetchall()
+    return con.execute(
+        "SELECT frame_key, caption_id, answer_json FROM captions ORDER BY frame_key"
+    ).fetchall()
 
 
 def stored(store: Path, sql: str) -> list[tuple]:
@@ -118,12 +123,19 @@ def stored(store: Path, sql: str) -> list[tuple]:
 
 
 def test_an_event_row_carries_the_job_with_its_exact_pixels(demo_dataset):
-    from poutine_label.pipeline.feeder import FeedSpec, frame_events
     from poutine_label.images import ImagePolicy
+    from poutine_label.pipeline.feeder import FeedSpec, frame_events
     from poutine_label.plugins import ReaderOptions, SamplingParams
 
     spec = FeedSpec(
-        "frames-jsonl", str(demo_dataset.root), ReaderOptions(), None, ImagePolicy(), SamplingParams(), "h", {}
+        "frames-jsonl",
+        str(demo_dataset.root),
+        ReaderOptions(),
+        None,
+        ImagePolicy(),
+        SamplingParams(),
+        "h",
+        {},
     )
     event = next(e for e in frame_events(spec) if e[0] == "job")
     row = encode_event(event)
@@ -132,7 +144,10 @@ def test_an_event_row_carries_the_job_with_its_exact_pixels(demo_dataset):
     images = [p["image"] for m in event[1].messages for p in m["content"] if p.get("type") == "image"]
     again = [p["image"] for m in back[1].messages for p in m["content"] if p.get("type") == "image"]
     assert images and len(images) == len(again)
-    assert all(a.size == b.size and a.mode == b.mode and a.tobytes() == b.tobytes() for a, b in zip(images, again))
+    assert all(
+        a.size == b.size and a.mode == b.mode and a.tobytes() == b.tobytes()
+        for a, b in zip(images, again, strict=True)
+    )
     assert back[1].caption_id == event[1].caption_id and back[2] == event[2]
 
 
@@ -174,7 +189,9 @@ def test_ray_run_stores_the_local_runs_caption_ids_and_answers_with_the_tiny_mod
         "SELECT frame_key, status, reason FROM frames ORDER BY 1",
     ):
         assert stored(tmp_path / "ray", sql) == stored(tmp_path / "local", sql), sql
-    record = next(r for r in CaptionStore.open(tmp_path / "ray").run_records() if r["run_id"] == remote["run_id"])
+    record = next(
+        r for r in CaptionStore.open(tmp_path / "ray").run_records() if r["run_id"] == remote["run_id"]
+    )
     assert record["executor"] == "ray" and record["status"] == "completed"
     assert record["cluster"]["nodes"] and record["cluster"]["resources"]["CPU"] == 4
     assert record["cluster"]["engine_actors"][0]["pid"] != os.getpid()
@@ -182,7 +199,9 @@ def test_ray_run_stores_the_local_runs_caption_ids_and_answers_with_the_tiny_mod
     assert again["already_done"] == local["captions"] + local["failures"] and again["submitted"] == 0
 
 
-def test_killing_an_engine_actor_mid_run_loses_nothing_and_doubles_nothing(ray_cluster, larger_dataset, tmp_path):
+def test_killing_an_engine_actor_mid_run_loses_nothing_and_doubles_nothing(
+    ray_cluster, larger_dataset, tmp_path
+):
     pid_dir = tmp_path / "pids"
     pid_dir.mkdir()
     store = tmp_path / "store"
@@ -217,7 +236,12 @@ def test_killing_an_engine_actor_mid_run_loses_nothing_and_doubles_nothing(ray_c
     assert report.status == "completed"
     rows = captions(store)
     assert len(rows) == 30 == len({r[0] for r in rows})  # one caption per frame
-    raw = stored(store, "SELECT count(*), count(DISTINCT caption_id) FROM read_parquet('" + str(store) + "/captions/*/*.parquet')")
+    raw = stored(
+        store,
+        "SELECT count(*), count(DISTINCT caption_id) FROM read_parquet('"
+        + str(store)
+        + "/captions/*/*.parquet')",
+    )
     assert raw[0][1] == 30  # the parts may hold a retried caption twice only if flushed before the death
     assert stored(store, "SELECT count(*) FROM frames WHERE status = 'queued'") == [(30,)]
     # A second run (either executor) finds every frame done.
@@ -245,5 +269,35 @@ def test_bad_input_is_recorded_as_with_the_local_executor(ray_cluster, demo_data
     sql = "SELECT frame_key, source, status, reason FROM frames WHERE status = 'bad_input'"
     assert stored(tmp_path / "ray", sql) == stored(tmp_path / "local", sql) != []
     assert captions(tmp_path / "ray") == captions(tmp_path / "local")
-    with pytest.raises(Exception, match="frames.jsonl"):
+    with pytest.raises(DatasetError, match=r"frames\.jsonl"):
         run(config(poisoned, tmp_path / "strict", strict=True))
+
+
+def test_ctrl_c_on_the_driver_stops_admitting_drains_and_resumes(ray_cluster, larger_dataset, tmp_path):
+    store = tmp_path / "store"
+    cfg = config(
+        larger_dataset,
+        store,
+        engine_options={"delay_s": "0.1"},
+        ray_batch_size=3,
+        max_in_flight=3,
+        ray_partitions=1,
+    )
+
+    def interrupt_after_the_first_part() -> None:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and not list(store.glob("captions/*/part-*.parquet")):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)  # the driver only: the Ray workers are not signalled
+
+    threading.Thread(target=interrupt_after_the_first_part, daemon=True).start()
+    with pytest.raises(RunInterrupted) as stopped:
+        run(cfg)
+    report = stopped.value.report
+    assert report.status == "interrupted"
+    rows = captions(store)
+    assert 0 < len(rows) < 30 and report.captions == len(rows)  # what was answered is stored
+    record = next(r for r in CaptionStore.open(store).run_records() if r["run_id"] == report.run_id)
+    assert record["status"] == "interrupted" and not list(store.glob("locks/stop-*"))
+    again = run(config(larger_dataset, store))
+    assert again.already_done == len(rows) and len(captions(store)) == 30

@@ -146,12 +146,16 @@ def run_command(
     ray_batch_size: Annotated[
         int | None,
         typer.Option(
-            "--ray-batch-size", min=1, help="ray: frames per engine-actor batch (default: --max-in-flight, else 64)"
+            "--ray-batch-size",
+            min=1,
+            help="ray: frames per engine-actor batch (default: --max-in-flight, else 64)",
         ),
     ] = None,
     gpus_per_actor: Annotated[
         float | None,
-        typer.Option("--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"),
+        typer.Option(
+            "--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"
+        ),
     ] = None,
     flush_rows: Annotated[int, typer.Option("--flush-rows", min=1, help="write a part every N rows")] = 256,
     flush_seconds: Annotated[

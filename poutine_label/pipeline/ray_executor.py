@@ -35,8 +35,9 @@ retry's writer (which reads the stored caption ids when the actor starts) drops 
 the next run (either executor) resumes from the store.
 
 Stopping (Ctrl-C on the driver, best effort): the first SIGINT writes a stop marker into the store
-(``locks/stop-<run_id>``); the reader tasks stop emitting when they see it, the actors answer and
-flush what they hold, and the run ends ``interrupted`` (exit 130). A second SIGINT leaves at once:
+(``locks/stop-<run_id>``); the reader tasks stop emitting when they see it, the actors take no
+new batch (the rows queued between the stages are dropped: their frames stay to do), answer and
+flush the batch they hold, and the run ends ``interrupted`` (exit 130). A second SIGINT leaves at once:
 Ray cancels the actors, and only their unflushed batches are lost. The marker lives in the store
 because the store is the one folder every node shares.
 """
@@ -48,6 +49,7 @@ import json
 import os
 import pickle
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -78,7 +80,7 @@ DEFAULT_BATCH = 64
 def require_ray() -> Any:
     try:
         import ray
-        import ray.data  # noqa: F401 - the [ray] extra is ray[data]
+        import ray.data
     except ImportError:
         raise MissingExtraError("ray", "ray") from None
     return ray
@@ -177,9 +179,10 @@ class EngineActor:
     in one group, or a failure), on a :class:`CaptionRun` of the driver's run id that only writes.
     """
 
-    def __init__(self, config: RunConfig, run_id: str) -> None:
+    def __init__(self, config: RunConfig, run_id: str, stop_path: str = "") -> None:
         self.run = CaptionRun(config, run_id=run_id)
         self.config = config
+        self.stop_path = stop_path
         self.writer_id = f"{run_id}-a{uuid.uuid4().hex[:8]}"
         store = CaptionStore.open(config.store)
         self.writer = store.writer(
@@ -207,6 +210,8 @@ class EngineActor:
     def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
         rows: list[dict[str, Any]] = []
         run_id = self.run.run_id
+        if self.stop_path and os.path.exists(self.stop_path):
+            return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
         for payload in batch["payload"]:
             event = decode_event(bytes(payload))
             kind = event[0]
@@ -296,6 +301,14 @@ def cluster_info(ray: Any) -> dict[str, Any]:
     return {"nodes": nodes, "resources": ray.cluster_resources()}
 
 
+def _mark_stop(stop: Any, path: Path, finished: threading.Event) -> None:
+    """Write the stop marker as soon as the first Ctrl-C is seen (the driver may be waiting on Ray)."""
+    while not finished.wait(0.1):
+        if stop.requested:
+            path.write_text(datetime.now(UTC).isoformat(timespec="seconds") + "\n", encoding="utf-8")
+            return
+
+
 def _poutine_error(exc: BaseException) -> PoutineError | None:
     """The project error inside what Ray raised for a failed task (its ``cause`` chain)."""
     seen: set[int] = set()
@@ -337,7 +350,9 @@ class RayCaptionRun(CaptionRun):
     def _dataset(self, ray: Any, spec: FeedSpec, stop_path: Path) -> Any:
         cfg = self.config
         resources = self._cluster.get("resources", {})
-        partitions = 1 if cfg.limit is not None else cfg.ray_partitions or max(1, int(resources.get("CPU", 1)))
+        partitions = (
+            1 if cfg.limit is not None else cfg.ray_partitions or max(1, int(resources.get("CPU", 1)))
+        )
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = False  # the run's own progress, fed from the actors
         context.print_on_execution_start = False
@@ -356,7 +371,7 @@ class RayCaptionRun(CaptionRun):
         actor = engine_resources(cfg, float(resources.get("GPU", 0)))
         return events.map_batches(
             EngineActor,
-            fn_constructor_kwargs={"config": cfg, "run_id": self.run_id},
+            fn_constructor_kwargs={"config": cfg, "run_id": self.run_id, "stop_path": str(stop_path)},
             batch_size=cfg.ray_batch_size or cfg.max_in_flight or DEFAULT_BATCH,
             compute=ray.data.ActorPoolStrategy(size=cfg.engine_actors),
             num_gpus=actor["num_gpus"],
@@ -402,13 +417,15 @@ class RayCaptionRun(CaptionRun):
         store.write_run(self._run_record(started_at))
         stop_path = store.root / "locks" / f"stop-{self.run_id}"
         stop_path.parent.mkdir(parents=True, exist_ok=True)
+        finished = threading.Event()
         try:
             with _StopSignal() as stop:
+                threading.Thread(
+                    target=_mark_stop, args=(stop, stop_path, finished), daemon=True, name="ray-stop"
+                ).start()
                 dataset = self._dataset(ray, self._spec(done, redo), stop_path)
                 for row in dataset.iter_rows():
                     self._take(json.loads(row["outcome"]))
-                    if stop.requested and not stop_path.exists():
-                        stop_path.write_text(datetime.now(UTC).isoformat(timespec="seconds") + "\n")
                 self.report.status = "interrupted" if stop.requested else "completed"
         except KeyboardInterrupt:
             self.report.status = "interrupted"
@@ -417,11 +434,14 @@ class RayCaptionRun(CaptionRun):
             error = _poutine_error(exc)
             self.report.status = "failed"
             shown = error or exc
-            self.report.error = str(shown) if isinstance(shown, EngineError) else f"{type(shown).__name__}: {shown}"
+            self.report.error = (
+                str(shown) if isinstance(shown, EngineError) else f"{type(shown).__name__}: {shown}"
+            )
             if error is not None and error is not exc:
                 raise error from exc
             raise
         finally:
+            finished.set()
             stop_path.unlink(missing_ok=True)
             self._notify()
             store.write_run(self._run_record(started_at))
