@@ -301,3 +301,12 @@ def test_ctrl_c_on_the_driver_stops_admitting_drains_and_resumes(ray_cluster, la
     assert record["status"] == "interrupted" and not list(store.glob("locks/stop-*"))
     again = run(config(larger_dataset, store))
     assert again.already_done == len(rows) and len(captions(store)) == 30
+
+
+def test_an_engine_error_in_an_actor_fails_the_run_with_its_message(ray_cluster, demo_dataset, tmp_path):
+    from poutine_label.errors import EngineError
+
+    with pytest.raises(EngineError, match="scripted engine failure"):
+        run(config(demo_dataset, tmp_path / "store", engine_options={"fail_after": "0"}))
+    record = CaptionStore.open(tmp_path / "store").run_records()[0]
+    assert record["status"] == "failed" and "scripted engine failure" in record["error"]

@@ -60,6 +60,7 @@ from typing import Any
 
 from PIL import Image
 
+from poutine_label import errors
 from poutine_label.answers import Answer
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
@@ -208,10 +209,21 @@ class EngineActor:
         outcome["not_stored"] += self.run.report.not_stored[listed:]
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
-        rows: list[dict[str, Any]] = []
-        run_id = self.run.run_id
         if self.stop_path and os.path.exists(self.stop_path):
             return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
+        try:
+            rows = self._answer(batch)
+        except PoutineError as exc:
+            # Ray Data hands the driver a UserCodeException without its cause: the error travels as
+            # a row, after what was answered is written (as the local run keeps it).
+            self.writer.flush()
+            error = {"type": type(exc).__name__, "message": str(exc), "hint": exc.hint}
+            rows = [{"kind": "error", "error": error}]
+        return {"outcome": [json.dumps(r, default=str) for r in rows]}
+
+    def _answer(self, batch: dict[str, Any]) -> list[dict[str, Any]]:
+        rows: list[dict[str, Any]] = []
+        run_id = self.run.run_id
         for payload in batch["payload"]:
             event = decode_event(bytes(payload))
             kind = event[0]
@@ -252,7 +264,7 @@ class EngineActor:
                 "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
             }
         )
-        return {"outcome": [json.dumps(r, default=str) for r in rows]}
+        return rows
 
     def __del__(self) -> None:
         try:
@@ -307,6 +319,16 @@ def _mark_stop(stop: Any, path: Path, finished: threading.Event) -> None:
         if stop.requested:
             path.write_text(datetime.now(UTC).isoformat(timespec="seconds") + "\n", encoding="utf-8")
             return
+
+
+def _rebuilt_error(error: dict[str, Any]) -> PoutineError:
+    """The actor's error, as its type (a :mod:`poutine_label.errors` class) with message and hint."""
+    cls = getattr(errors, str(error.get("type")), None)
+    if not (isinstance(cls, type) and issubclass(cls, PoutineError)):
+        cls = EngineError
+    rebuilt = cls.__new__(cls)
+    PoutineError.__init__(rebuilt, str(error.get("message")), hint=error.get("hint"))
+    return rebuilt
 
 
 def _poutine_error(exc: BaseException) -> PoutineError | None:
@@ -395,6 +417,8 @@ class RayCaptionRun(CaptionRun):
             report.frames_seen += 1
             report.skipped += kind == "skipped"
             report.already_done += kind == "done"
+        elif kind == "error":
+            raise _rebuilt_error(outcome["error"])
         elif kind == "batch":
             self._engine_info = outcome["engine_info"] or self._engine_info
             self._actors[outcome["actor"]["writer"]] = outcome["actor"]
