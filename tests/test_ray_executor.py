@@ -157,13 +157,44 @@ def test_actor_resources_come_from_the_engine(demo_dataset, tmp_path):
         return engine_resources(cfg, cluster_gpus)["num_gpus"]
 
     assert gpus("vllm") == 1
-    assert gpus("vllm", {"tensor_parallel_size": "4"}) == 4
-    assert gpus("vllm", {"preset": "72b-fp8-2xh100"}) == 2
+    assert gpus("vllm", {"tensor_parallel_size": "4", "distributed_executor_backend": "mp"}) == 4
+    assert gpus("transformers", {"device": "cpu"}, cluster_gpus=8) == 0
     assert gpus("transformers", {"device": "cpu"}, cluster_gpus=8) == 0
     assert gpus("transformers", {}, cluster_gpus=0) == 0
     assert gpus("transformers", {}, cluster_gpus=2) == 1
     assert gpus("openai", cluster_gpus=2) == 0
     assert gpus("openai", gpus_per_actor=0.5) == 0.5
+
+
+def test_a_multi_gpu_vllm_engine_gets_a_placement_group_of_its_tp_x_pp_bundles(
+    demo_dataset, tmp_path, monkeypatch
+):
+    """As ``ray.data.llm`` places vLLM: the ``ray`` executor backend, no GPU on the actor itself,
+    and one packed placement group per actor with a GPU bundle per tensor/pipeline-parallel worker."""
+    import ray
+
+    from poutine_label.pipeline import ray_executor
+
+    for options, bundles in (
+        ({"tensor_parallel_size": "2", "pipeline_parallel_size": "2"}, 4),
+        ({"preset": "72b-fp8-2xh100"}, 2),
+    ):
+        cfg = config(demo_dataset, tmp_path, engine="vllm", engine_options=options)
+        actor = engine_resources(cfg)
+        assert actor["num_gpus"] == 0 and actor["engine_options"]["distributed_executor_backend"] == "ray"
+        made = []
+        monkeypatch.setattr(
+            ray.util, "placement_group", lambda b, strategy, made=made: made.append((b, strategy)) or "pg"
+        )
+        monkeypatch.setattr(
+            "ray.util.scheduling_strategies.PlacementGroupSchedulingStrategy",
+            lambda pg, placement_group_capture_child_tasks: (pg, placement_group_capture_child_tasks),
+        )
+        assert actor["ray_remote_args_fn"]() == {"scheduling_strategy": ("pg", True)}
+        assert made == [([{"GPU": 1, "CPU": 1}] * bundles, "PACK")]
+    assert ray_executor.placement_group_strategy is actor["ray_remote_args_fn"].func
+    one = engine_resources(config(demo_dataset, tmp_path, engine="vllm"))
+    assert one["ray_remote_args_fn"] is None and "distributed_executor_backend" not in one["engine_options"]
 
 
 def test_ray_run_stores_the_local_runs_caption_ids_and_answers_with_the_tiny_model(

@@ -55,6 +55,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import replace
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -277,26 +278,62 @@ class EngineActor:
 
 
 # ----------------------------------------------------------------------------- resources
-def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, float]:
-    """``num_gpus`` (and ``num_cpus``) each engine actor reserves.
+def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, Any]:
+    """What each engine actor reserves, and the engine options it runs with.
 
-    vllm: ``tensor_parallel_size`` GPUs (the preset's, else 1), the actor seeing them all (as
-    ``ray.data.llm`` places a single-node ``uni``/``mp`` engine: ``num_gpus = tp x pp`` on the
-    actor); transformers: one GPU for ``device=cuda``/``cuda:N``, or for ``auto`` on a cluster
-    with GPUs; other engines (openai, plugins): none. ``--gpus-per-actor`` overrides.
+    Returns ``num_gpus``, ``num_cpus``, ``ray_remote_args_fn`` (None, or the function Ray Data
+    calls for each actor's scheduling) and ``engine_options``. As ``ray.data.llm`` places vLLM:
+
+    * vllm on one GPU, or with ``distributed_executor_backend=mp``/``uni``: the actor reserves
+      ``tensor_parallel_size x pipeline_parallel_size`` GPUs and vLLM runs its workers in them;
+    * vllm on more than one GPU otherwise: vLLM's ``ray`` executor backend, the actor reserving no
+      GPU, and each actor scheduled into its own placement group of TP x PP bundles of
+      ``{"GPU": 1, "CPU": 1}`` (``PACK``; child tasks captured), in which vLLM places its workers,
+      across nodes when one node lacks them;
+    * transformers: one GPU for ``device=cuda``/``cuda:N``, or for ``auto`` on a cluster with
+      GPUs; other engines (openai, plugins): none.
+
+    ``--gpus-per-actor`` overrides the GPU count (and the placement group).
     """
+    options = dict(config.engine_options)
+    remote_args_fn = None
     if config.gpus_per_actor is not None:
         gpus = config.gpus_per_actor
     elif config.engine == "vllm":
         from poutine_label.plugins.engines.vllm_engine import VllmOptions  # imports no vllm
 
-        gpus = float(VllmOptions.parse(config.engine_options).tensor_parallel_size or 1)
+        vllm = VllmOptions.parse(options)
+        gpus = float(vllm.gpus)
+        backend = vllm.distributed_executor_backend or ("ray" if vllm.gpus > 1 else None)
+        if backend == "ray":
+            options["distributed_executor_backend"] = "ray"
+            remote_args_fn = partial(placement_group_strategy, vllm.gpus)
+            gpus = 0.0
     elif config.engine == "transformers":
-        device = str(config.engine_options.get("device", "auto")).strip().lower() or "auto"
+        device = str(options.get("device", "auto")).strip().lower() or "auto"
         gpus = 1.0 if device.startswith("cuda") or (device == "auto" and cluster_gpus >= 1) else 0.0
     else:
         gpus = 0.0
-    return {"num_gpus": gpus, "num_cpus": 1.0}
+    return {
+        "num_gpus": gpus,
+        "num_cpus": 1.0,
+        "ray_remote_args_fn": remote_args_fn,
+        "engine_options": options,
+    }
+
+
+def placement_group_strategy(bundles: int) -> dict[str, Any]:
+    """One engine actor's scheduling: a new placement group of ``bundles`` GPU bundles, packed,
+    that vLLM's ``ray`` executor backend places its tensor/pipeline-parallel workers in."""
+    import ray
+    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+    group = ray.util.placement_group([{"GPU": 1, "CPU": 1}] * bundles, strategy="PACK")
+    return {
+        "scheduling_strategy": PlacementGroupSchedulingStrategy(
+            group, placement_group_capture_child_tasks=True
+        )
+    }
 
 
 def cluster_info(ray: Any) -> dict[str, Any]:
@@ -391,9 +428,16 @@ class RayCaptionRun(CaptionRun):
             },
         )
         actor = engine_resources(cfg, float(resources.get("GPU", 0)))
+        placement = {"ray_remote_args_fn": actor["ray_remote_args_fn"]} if actor["ray_remote_args_fn"] else {}
+        actor_config = replace(cfg, engine_options=actor["engine_options"])
         return events.map_batches(
             EngineActor,
-            fn_constructor_kwargs={"config": cfg, "run_id": self.run_id, "stop_path": str(stop_path)},
+            fn_constructor_kwargs={
+                "config": actor_config,
+                "run_id": self.run_id,
+                "stop_path": str(stop_path),
+            },
+            **placement,
             batch_size=cfg.ray_batch_size or cfg.max_in_flight or DEFAULT_BATCH,
             compute=ray.data.ActorPoolStrategy(size=cfg.engine_actors),
             num_gpus=actor["num_gpus"],

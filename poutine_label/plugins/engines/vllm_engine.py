@@ -52,6 +52,10 @@ option given explicitly overrides the preset:
 
 ``preset``                  one of :data:`PRESETS` (the reference's Qwen2.5-VL-72B checkpoints)
 ``tensor_parallel_size``    GPUs per engine (vLLM default 1)
+``pipeline_parallel_size``  pipeline stages per engine (vLLM default 1); GPUs = TP x PP
+``distributed_executor_backend`` ``mp``, ``ray`` or ``uni`` (vLLM picks by default; under
+                            ``run --executor ray`` an engine of more than one GPU uses ``ray``,
+                            its workers placed in a placement group, as ``ray.data.llm`` does)
 ``max_model_len``           context length to reserve per sequence (prompt + answer)
 ``max_num_seqs``            sequences decoded together
 ``gpu_memory_utilization``  share of each GPU's memory vLLM may take (vLLM default 0.92)
@@ -100,6 +104,7 @@ from poutine_label.plugins.engines.options import as_bool, as_choice, as_float, 
 
 EXTRA = "vllm"
 BACKENDS = ("xgrammar", "guidance")
+EXECUTOR_BACKENDS = ("mp", "ray", "uni")
 DTYPES = ("auto", "bfloat16", "float16", "float32")
 ENCODER_TP_MODES = ("weights", "data")
 _DTYPE_ALIASES = {"bf16": "bfloat16", "fp16": "float16", "half": "float16", "fp32": "float32"}
@@ -153,6 +158,8 @@ class VllmOptions:
     preset: str | None = None
     model: str | None = None  # from the preset; EngineConfig.model overrides it
     tensor_parallel_size: int | None = None
+    pipeline_parallel_size: int | None = None
+    distributed_executor_backend: str | None = None
     max_model_len: int | None = None
     max_num_seqs: int | None = None
     gpu_memory_utilization: float | None = None
@@ -212,6 +219,10 @@ class VllmOptions:
             preset=preset,
             model=as_text(raw.get("model")),
             tensor_parallel_size=opt("tensor_parallel_size", as_int),
+            pipeline_parallel_size=opt("pipeline_parallel_size", as_int),
+            distributed_executor_backend=opt(
+                "distributed_executor_backend", lambda n, v: as_choice(n, v, EXECUTOR_BACKENDS)
+            ),
             max_model_len=opt("max_model_len", as_int),
             max_num_seqs=opt("max_num_seqs", as_int),
             gpu_memory_utilization=opt("gpu_memory_utilization", lambda n, v: as_float(n, v, 0.01, 1.0)),
@@ -231,6 +242,11 @@ class VllmOptions:
             revision=as_text(raw.get("revision")),
             load_format=as_text(raw.get("load_format")),
         )
+
+    @property
+    def gpus(self) -> int:
+        """GPUs one engine uses: tensor parallel x pipeline parallel."""
+        return (self.tensor_parallel_size or 1) * (self.pipeline_parallel_size or 1)
 
     def mm_processor_kwargs(self, model: str | None = None) -> dict[str, Any] | None:
         """The resolution bounds as ``{"size": {"shortest_edge", "longest_edge"}}``.
@@ -265,6 +281,8 @@ class VllmOptions:
             "revision": self.revision,
             "load_format": self.load_format,
             "tensor_parallel_size": self.tensor_parallel_size,
+            "pipeline_parallel_size": self.pipeline_parallel_size,
+            "distributed_executor_backend": self.distributed_executor_backend,
             "max_model_len": self.max_model_len,
             "max_num_seqs": self.max_num_seqs,
             "gpu_memory_utilization": self.gpu_memory_utilization,
