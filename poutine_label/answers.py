@@ -27,14 +27,16 @@ import pydantic
 
 from poutine_label.plugins import Engine, GenerationRequest, GenerationResult, SamplingParams
 from poutine_label.schemas import Annotation, published_schema
+from poutine_label.store.tables import (
+    REASON_EMPTY,
+    REASON_ENGINE,
+    REASON_JSON,
+    REASON_LENGTH,
+    REASON_MODEL,
+    REASON_SCHEMA,
+)
 
-# Failure reasons (the ``reason`` column of the failures table).
-REASON_LENGTH = "length"
-REASON_JSON = "invalid_json"
-REASON_SCHEMA = "schema"
-REASON_MODEL = "model"
-REASON_ENGINE = "engine_error"
-REASON_EMPTY = "empty"
+# The failure reasons of the answer policy (the failures table's vocabulary is the store's).
 FAILURE_REASONS = (REASON_LENGTH, REASON_JSON, REASON_SCHEMA, REASON_MODEL, REASON_ENGINE, REASON_EMPTY)
 
 

@@ -21,7 +21,7 @@ to turn the ``ValueError`` of a bad frame into an issue naming its file and reco
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -251,10 +251,3 @@ def frame_inputs(frame: Frame) -> dict[str, Any]:
         ],
         "calibrations": {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())},
     }
-
-
-def ordered_cameras(views: Sequence[View]) -> list[str]:
-    seen: dict[str, None] = {}
-    for v in views:
-        seen.setdefault(v.camera, None)
-    return list(seen)

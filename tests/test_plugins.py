@@ -85,3 +85,16 @@ def test_a_plugin_that_fails_to_import_names_its_distribution(tmp_path):
             get_engine("nope")
     finally:
         uninstall(site)
+
+
+def test_reader_options_round_trip_through_a_run_record():
+    from poutine_label.plugins import ReaderOptions
+
+    options = ReaderOptions(stride_s=0.5, max_image_pixels=1_000_000, extra={"rated_frames": "0"})
+    assert ReaderOptions.from_json(options.to_json()) == options
+    old = ReaderOptions.from_json({"stride_s": 2.0, "camera": "FRONT"})  # a record before max_image_pixels
+    assert (old.stride_s, old.max_image_pixels, old.extra) == (
+        2.0,
+        ReaderOptions().max_image_pixels,
+        {"camera": "FRONT"},
+    )

@@ -61,13 +61,9 @@ class ReportImages:
             return f"run {run_id} has no dataset record (pass --dataset and --root)"
         key = (dataset, root)
         if key not in self._readers:
-            options = config.get("reader_options") or {}
-            extra = {k: str(v) for k, v in options.items() if k not in ("stride_s", "max_image_pixels")}
             try:
                 self._readers[key] = open_reader(
-                    dataset,
-                    Path(root),
-                    ReaderOptions(stride_s=float(options.get("stride_s", 1.0)), extra=extra),
+                    dataset, Path(root), ReaderOptions.from_json(config.get("reader_options"))
                 )
             except Exception as exc:  # the dataset moved or is not mounted here
                 self._readers[key] = f"dataset {dataset} at {root} unavailable: {_reason(exc)}"

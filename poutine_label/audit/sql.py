@@ -46,7 +46,7 @@ import duckdb
 from poutine_label.errors import PoutineError
 from poutine_label.store import CaptionStore
 from poutine_label.store.integrity import is_read_error
-from poutine_label.store.layout import TABLES
+from poutine_label.store.layout import TABLES, run_record_files
 
 _QUERY_HINT = "use SELECT (or WITH, DESCRIBE, SHOW, SUMMARIZE, PIVOT, EXPLAIN); the store is not changed"
 
@@ -152,7 +152,7 @@ def _store_files(store: CaptionStore) -> list[str]:
     """The store's part files and run records, as the views name them, if they lie in the store."""
     root = store.root.resolve()
     files = [p for table in TABLES for p in store.parts(table)]
-    files += sorted((store.root / "runs").glob("*.json"))
+    files += run_record_files(store.root)
     return [str(p) for p in files if p.resolve().is_relative_to(root)]
 
 

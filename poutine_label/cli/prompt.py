@@ -54,7 +54,7 @@ def prompt_command(
     prepared = render_annotation_prompt(frame, policy, decode_images=False)
     counts = prompt_tokens(prepared, load_tokenizer(model) if model else None)
     system = prepared.messages[0]["content"][0]["text"]
-    user = "".join("<image>" if p["type"] == "image" else p["text"] for p in prepared.messages[1]["content"])
+    user = "".join(p["text"] for p in prepared.text_only_messages()[1]["content"])
     if fmt is OutputFormat.json:
         emit_json(
             {

@@ -20,14 +20,10 @@ records and their checks), ``images``, ``formats/`` (one module per trainer), ``
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
-
 from poutine_label.export.exporter import Conditioning, export_grpo, export_sft
 from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
 from poutine_label.export.samples import ExportError, RaterReference, Sample
 from poutine_label.export.source import DatasetSpec, resolve_dataset
-from poutine_label.store import CaptionStore
 
 __all__ = [
     "EXPORT_MAX_SIZE",
@@ -39,32 +35,5 @@ __all__ = [
     "Sample",
     "export_grpo",
     "export_sft",
-    "export_sft_jsonl",
     "resolve_dataset",
 ]
-
-
-def export_sft_jsonl(
-    store: CaptionStore,
-    out_dir: Path,
-    *,
-    root: Path | None = None,
-    dataset: str | None = None,
-    with_history: bool = True,
-    filename: str = "sft.jsonl",
-) -> dict[str, Any]:
-    """Every frame of the dataset a store was captioned from, as ms-swift ``messages`` + ``images`` JSONL.
-
-    The first exporter's entry point, kept for callers: :func:`export_sft` with ``format="swift"``,
-    every frame selected and every caption used.
-    """
-    spec = resolve_dataset(store, dataset, root)
-    name = filename[: -len(".jsonl")] if filename.endswith(".jsonl") else filename
-    return export_sft(
-        Path(out_dir),
-        spec,
-        store,
-        format="swift",
-        name=name,
-        conditioning=Conditioning(with_history, with_history),
-    )

@@ -93,10 +93,8 @@ def resolve_dataset(
                 hint="pass --root DIR",
             )
         root = Path(roots[0])
-    run_opts: dict[str, Any] = dict((matching[-1].get("reader_options") or {}) if matching else {})
-    run_stride = float(run_opts.pop("stride_s", 1.0) or 1.0)
-    run_opts.pop("max_image_pixels", None)  # a ReaderOptions field, not a reader option
-    extra = {k: str(v) for k, v in run_opts.items() if v is not None}
+    run_opts = ReaderOptions.from_json(matching[-1].get("reader_options") if matching else None)
+    run_stride, extra = run_opts.stride_s, dict(run_opts.extra)
     if reader_opts:  # given options replace the run's (a run's options are all or nothing)
         extra = dict(reader_opts)
     return DatasetSpec(dataset, Path(root), stride_s if stride_s is not None else run_stride, extra)

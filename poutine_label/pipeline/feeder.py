@@ -40,10 +40,10 @@ from poutine_label.frames import Frame, FrameKey, FrameOrIssue, ReaderIssue
 from poutine_label.identity import caption_id
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import prepare_job
+from poutine_label.pipeline.rows import frame_row
 from poutine_label.pipeline.sharding import Shard, stable_bucket
 from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
 from poutine_label.prompts import UnknownVariantError, load_prompt
-from poutine_label.store.rows import frame_row
 
 NO_FUTURE_REASON = "no ground-truth future trajectory (the annotation prompt needs one)"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>

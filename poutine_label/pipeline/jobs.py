@@ -13,8 +13,8 @@ from typing import Any
 
 from poutine_label.frames import Frame
 from poutine_label.images import ImagePolicy
+from poutine_label.pipeline.rows import input_columns, key_columns
 from poutine_label.prompts import render_annotation_prompt
-from poutine_label.store.rows import input_columns, key_columns
 
 
 @dataclass

@@ -68,10 +68,11 @@ from poutine_label.frames import ReaderIssue
 from poutine_label.pipeline.answering import AnswerStream
 from poutine_label.pipeline.feeder import FeedSpec, frame_events
 from poutine_label.pipeline.jobs import Job
+from poutine_label.pipeline.rows import issue_row
 from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport, _StopSignal
 from poutine_label.store import CaptionStore
+from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks, dead_runs, mark_crashed
-from poutine_label.store.rows import issue_row
 
 __all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
 
@@ -483,7 +484,7 @@ class RayCaptionRun(CaptionRun):
         done = store.caption_ids() if "failed" in cfg.redo else store.done_ids()
         redo = self._redo(store)
         store.write_run(self._run_record(started_at))
-        stop_path = store.root / "locks" / f"stop-{self.run_id}"
+        stop_path = store.root / LOCKS / f"stop-{self.run_id}"
         stop_path.parent.mkdir(parents=True, exist_ok=True)
         finished = threading.Event()
         try:

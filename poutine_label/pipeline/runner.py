@@ -61,6 +61,7 @@ from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.answering import AnswerStream
 from poutine_label.pipeline.feeder import NO_FUTURE_REASON, Feeder, FeedSpec
 from poutine_label.pipeline.jobs import Job
+from poutine_label.pipeline.rows import Provenance, caption_row, failure_row, issue_row
 from poutine_label.pipeline.sharding import Shard
 from poutine_label.plugins import (
     Engine,
@@ -73,7 +74,6 @@ from poutine_label.plugins import (
 from poutine_label.schemas import answer_token_budget, published_schema, schema_hash
 from poutine_label.store import CaptionStore, StoreWriter
 from poutine_label.store.locks import LockScope, RunLocks, acquire_run_locks, dead_runs, mark_crashed
-from poutine_label.store.rows import Provenance, caption_row, failure_row, issue_row
 
 __all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport", "run"]
 
@@ -123,11 +123,7 @@ class RunConfig:
             "limit": self.limit,
             "strict": self.strict,
             "engine_options": {k: str(v) for k, v in self.engine_options.items()},
-            "reader_options": {
-                "stride_s": self.reader_options.stride_s,
-                "max_image_pixels": self.reader_options.max_image_pixels,
-                **self.reader_options.extra,
-            },
+            "reader_options": self.reader_options.to_json(),
             "sampling": self.sampling.to_json(),
             "retry": self.retry.to_json(),
             "image_policy": self.image_policy.to_json(),

@@ -57,6 +57,20 @@ class ReaderOptions:
     # images over this many pixels are refused, not decoded (``--max-image-pixels``)
     max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
+    def to_json(self) -> dict[str, Any]:
+        """What a run record keeps (``config.reader_options``): the reader's own options flat,
+        beside ``stride_s`` and ``max_image_pixels``."""
+        return {"stride_s": self.stride_s, "max_image_pixels": self.max_image_pixels, **self.extra}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any] | None) -> ReaderOptions:
+        """The options of a run record (records older than ``max_image_pixels`` lack it)."""
+        data = dict(data or {})
+        stride = float(data.pop("stride_s", 1.0) or 1.0)
+        pixels = int(data.pop("max_image_pixels", DEFAULT_MAX_IMAGE_PIXELS) or DEFAULT_MAX_IMAGE_PIXELS)
+        extra = {str(k): str(v) for k, v in data.items() if v is not None}
+        return cls(stride_s=stride, max_image_pixels=pixels, extra=extra)
+
 
 class Reader(ABC):
     """Reads one dataset format and yields annotation frames.

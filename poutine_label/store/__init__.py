@@ -37,19 +37,19 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 
 from poutine_label import __version__
-from poutine_label.answers import REASON_ENGINE
 from poutine_label.errors import StoreError
 from poutine_label.store.integrity import good_parts, good_run_files, remove_temporaries
 from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
     FORMAT_VERSION,
+    RUNS,
     TABLES,
     part_files,
     run_path,
     unrelated_entries,
 )
-from poutine_label.store.tables import SCHEMAS
+from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
 __all__ = ["CaptionStore", "StoreWriter"]
@@ -198,7 +198,7 @@ class CaptionStore:
         os.replace(tmp, meta_path)
         for table in TABLES:
             (root / table).mkdir(exist_ok=True)
-        (root / "runs").mkdir(exist_ok=True)
+        (root / RUNS).mkdir(exist_ok=True)
         return cls(root, meta)
 
     # ------------------------------------------------------------------ writing

@@ -36,7 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poutine_label.errors import StoreError
-from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files
+from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files, run_record_files
 
 STALE_TMP_S = 600.0
 REPAIR_HINT = "run `poutine-label store check --repair --store {root}` to quarantine it"
@@ -163,7 +163,7 @@ def good_parts(root: Path, table: str) -> list[Path]:
 
 
 def run_files(root: Path) -> list[Path]:
-    return sorted((root / "runs").glob("*.json"))
+    return run_record_files(root)
 
 
 def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:

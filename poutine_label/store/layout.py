@@ -29,10 +29,12 @@ TABLES = ("captions", "failures", "frames", "checks")
 PART_PATTERN = "{table}/{run_id}/part-{seq:06d}.parquet"
 PART_GLOB = "{table}/*/part-*.parquet"
 TMP_SUFFIX = ".tmp"
-RUN_PATTERN = "runs/{run_id}.json"
+RUNS = "runs"
+RUN_PATTERN = RUNS + "/{run_id}.json"
 QUARANTINE = "quarantine"
+LOCKS = "locks"
 # Top-level names a store may hold besides FORMAT_FILE (``store init --adopt`` refuses others).
-STORE_DIRS = (*TABLES, "runs", QUARANTINE, "locks")  # locks: store/locks.py
+STORE_DIRS = (*TABLES, RUNS, QUARANTINE, LOCKS)  # locks: store/locks.py
 STORE_FILE_GLOBS = ("compaction-*.json", f"*{TMP_SUFFIX}")
 
 
@@ -48,6 +50,11 @@ def run_path(root: Path, run_id: str) -> Path:
     return root / RUN_PATTERN.format(run_id=run_id)
 
 
+def run_record_files(root: Path) -> list[Path]:
+    """Every ``runs/<run_id>.json`` of a store, sorted (unchecked: ``integrity`` judges them)."""
+    return sorted((root / RUNS).glob("*.json"))
+
+
 def unrelated_entries(root: Path) -> list[str]:
     """Files under ``root`` that are no part of a store's layout (relative paths, sorted)."""
     out = []
@@ -59,7 +66,7 @@ def unrelated_entries(root: Path) -> list[str]:
                     for p in sorted(entry.rglob("*"))
                     if p.is_file() and not _is_part_file(p.relative_to(entry))
                 ]
-            elif entry.name == "runs":
+            elif entry.name == RUNS:
                 out += [
                     str(p.relative_to(root))
                     for p in sorted(entry.iterdir())

@@ -43,8 +43,9 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from poutine_label.errors import StoreError
+from poutine_label.store.layout import LOCKS, run_record_files
 
-LOCKS_DIR = "locks"
+LOCKS_DIR = LOCKS
 GATE_NAME = "gate"
 SHARD_GLOB = "shard-*of*.lock"
 CRASHED_ERROR = "the process stopped without closing the run (killed?)"
@@ -241,7 +242,7 @@ def _lock_held_by(root: Path, rel: str, run_id: str) -> bool | None:
 
 
 def _run_records(root: Path) -> Iterator[tuple[Path, dict[str, Any]]]:
-    for path in sorted((root / "runs").glob("*.json")):
+    for path in run_record_files(root):
         try:
             record = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):

@@ -44,7 +44,7 @@ from poutine_label.store.integrity import (
     run_record_problem,
     temporaries,
 )
-from poutine_label.store.layout import QUARANTINE, TABLES, TMP_SUFFIX, part_files
+from poutine_label.store.layout import QUARANTINE, RUNS, TABLES, TMP_SUFFIX, part_files
 from poutine_label.store.locks import dead_runs, mark_crashed
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import _fsync_dir
@@ -235,7 +235,7 @@ def repair(root: Path, *, deep: bool = False) -> dict[str, Any]:
         os.replace(path, target / rel)
         moved.append(str(rel))
         folder = path.parent
-        if folder != root / "runs" and folder.is_dir() and not any(folder.iterdir()):
+        if folder != root / RUNS and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
     removed = [str(p.relative_to(root)) for p in remove_temporaries(root)]
     crashed = mark_crashed(root, dead_runs(root))

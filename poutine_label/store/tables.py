@@ -120,6 +120,25 @@ CHECKS = pa.schema(
     ]
 )
 
+# The ``reason`` of a failures row. Engine errors (nothing was answered) are not final: a re-run
+# asks again. A row the store could not take (``store_write``) keeps its answer as raw text.
+REASON_LENGTH = "length"
+REASON_JSON = "invalid_json"
+REASON_SCHEMA = "schema"
+REASON_MODEL = "model"
+REASON_ENGINE = "engine_error"
+REASON_EMPTY = "empty"
+REASON_STORE_WRITE = "store_write"
+FAILURE_REASONS = (
+    REASON_LENGTH,
+    REASON_JSON,
+    REASON_SCHEMA,
+    REASON_MODEL,
+    REASON_ENGINE,
+    REASON_EMPTY,
+    REASON_STORE_WRITE,
+)
+
 SCHEMAS: dict[str, pa.Schema] = {
     "captions": CAPTIONS,
     "failures": FAILURES,

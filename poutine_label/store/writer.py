@@ -34,9 +34,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_path
-from poutine_label.store.tables import FAILURES, SCHEMAS
+from poutine_label.store.tables import FAILURES, REASON_STORE_WRITE, SCHEMAS
 
-REASON_STORE_WRITE = "store_write"
 # Conversion errors of a row's values (ArrowInvalid is a ValueError, ArrowTypeError a TypeError).
 _ROW_ERRORS = (pa.ArrowException, OverflowError, TypeError, ValueError)
 

@@ -1,4 +1,5 @@
-"""Builders of store rows from frames, prepared prompts and answers (schemas in ``tables.py``)."""
+"""Builders of store rows from frames, prepared prompts, jobs and answers (the schemas are the
+store's, ``store/tables.py``: the store itself knows rows and tables only)."""
 
 from __future__ import annotations
 
