@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, get_args, get_
 
 import numpy as np
 import pyarrow as pa
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 if TYPE_CHECKING:
     from poutine_label.frames import Frame
@@ -188,6 +188,10 @@ def check_pixels(width: int, height: int, limit: int, what: str = "image") -> No
         )
 
 
+_SPEED = TypeAdapter(Speed)
+_ACCEL = TypeAdapter(Accel | None)
+
+
 def _number(value: Any) -> Any:
     """A NumPy or Python number as a float; anything else unchanged (validation then names it)."""
     if isinstance(value, bool):
@@ -202,10 +206,16 @@ def validate_frame(frame: Frame, pixel_limit: int | None = None) -> None:
     from poutine_label.frames import frame_inputs
     from poutine_label.images import pixel_limit as current_limit
 
+    # frame_inputs() converts numbers with float(): first check what the reader actually gave.
+    for name, value, adapter in (
+        ("speed_mps", frame.speed_mps, _SPEED),
+        ("accel_mps2", frame.accel_mps2, _ACCEL),
+    ):
+        try:
+            adapter.validate_python(_number(value))
+        except ValidationError as exc:
+            raise InvalidValue(f"values: {name}: {exc.errors()[0]['msg']} (got {value!r})") from None
     inputs = frame_inputs(frame)
-    # frame_inputs() converts numbers with float(); check what the reader actually gave.
-    inputs["speed_mps"] = _number(frame.speed_mps)
-    inputs["accel_mps2"] = None if frame.accel_mps2 is None else _number(frame.accel_mps2)
     key = frame.key
     _check(
         KeyColumns,
