@@ -5,7 +5,8 @@ The annotation system prompt is the paper's text; its CoVLA variant changes the 
 paper's figure caption names. The user turn is rendered by ``user.jinja``: each image with its label
 (time offset and camera), then the intent and the trajectories as fixed-decimal text.
 
-Messages are OpenAI-style chat messages. Image parts are ``{"type": "image", "image": PIL.Image}``;
+Messages are OpenAI-style chat messages, typed in ``chat.py``. Image parts are
+``{"type": "image", "image": PIL.Image, "uuid": "<ref>@WxH"}``;
 each engine adapts that one part type (``image_pil`` for vLLM, a data URI for HTTP endpoints). The
 fixed system prompt comes first so that engines with prefix caching share it across frames.
 
@@ -26,6 +27,7 @@ import jinja2
 import numpy as np
 from PIL import Image
 
+from poutine_label.chat import ChatMessage, ImagePart
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame, View
 from poutine_label.hashing import content_hash
@@ -149,7 +151,7 @@ class PreparedPrompt:
 
     frame: Frame
     template: PromptTemplate
-    messages: list[dict[str, Any]]
+    messages: list[ChatMessage]
     images: list[PreparedImage]
 
     @property
@@ -200,7 +202,7 @@ def render_annotation_prompt(
         view = views[index]
         resize = policy.resize_for(is_current_front=view is frame.current_front)
         size = resize.output_size(view.width, view.height)
-        part: dict[str, Any] = {"type": "image", "image": None}
+        part: ImagePart = {"type": "image", "image": None, "uuid": ""}
         if decode_images:
             img: Image.Image = view.load(resize)
             size = img.size

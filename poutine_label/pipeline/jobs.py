@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from poutine_label.chat import ChatMessage
 from poutine_label.frames import Frame
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.rows import input_columns, key_columns
@@ -20,7 +21,7 @@ from poutine_label.prompts import render_annotation_prompt
 @dataclass
 class Job:
     caption_id: str
-    messages: list[dict[str, Any]]
+    messages: list[ChatMessage]
     key: dict[str, Any]
     inputs: dict[str, Any]
     template: dict[str, str]

@@ -21,6 +21,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from poutine_label.chat import ChatMessage
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
@@ -152,7 +153,7 @@ class SamplingParams:
 @dataclass
 class GenerationRequest:
     request_id: str
-    messages: list[dict[str, Any]]
+    messages: list[ChatMessage]  # typed parts: poutine_label/chat.py
     sampling: SamplingParams
     json_schema: dict[str, Any] | None = None
 
