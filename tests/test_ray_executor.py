@@ -124,7 +124,7 @@ def stored(store: Path, sql: str) -> list[tuple]:
 
 def test_an_event_row_carries_the_job_with_its_exact_pixels(demo_dataset):
     from poutine_label.images import ImagePolicy
-    from poutine_label.pipeline.feeder import FeedSpec, frame_events
+    from poutine_label.pipeline.feeder import FeedSpec, JobEvent, frame_events
     from poutine_label.plugins import ReaderOptions, SamplingParams
 
     spec = FeedSpec(
@@ -137,18 +137,18 @@ def test_an_event_row_carries_the_job_with_its_exact_pixels(demo_dataset):
         "h",
         {},
     )
-    event = next(e for e in frame_events(spec) if e[0] == "job")
+    event = next(e for e in frame_events(spec) if isinstance(e, JobEvent))
     row = encode_event(event)
     assert row["kind"] == "job" and isinstance(row["payload"], bytes)
     back = decode_event(row["payload"])
-    images = [p["image"] for m in event[1].messages for p in m["content"] if p.get("type") == "image"]
-    again = [p["image"] for m in back[1].messages for p in m["content"] if p.get("type") == "image"]
+    images = [p["image"] for m in event.job.messages for p in m["content"] if p.get("type") == "image"]
+    again = [p["image"] for m in back.job.messages for p in m["content"] if p.get("type") == "image"]
     assert images and len(images) == len(again)
     assert all(
         a.size == b.size and a.mode == b.mode and a.tobytes() == b.tobytes()
         for a, b in zip(images, again, strict=True)
     )
-    assert back[1].caption_id == event[1].caption_id and back[2] == event[2]
+    assert back.job.caption_id == event.job.caption_id and back.frame_row == event.frame_row
 
 
 def test_actor_resources_come_from_the_engine(demo_dataset, tmp_path):

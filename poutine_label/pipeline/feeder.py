@@ -33,13 +33,13 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, ClassVar
 
 from poutine_label.columns import InvalidValue, validate_job_columns
 from poutine_label.frames import Frame, FrameKey, FrameOrIssue, ReaderIssue
 from poutine_label.identity import caption_id
 from poutine_label.images import ImagePolicy
-from poutine_label.pipeline.jobs import prepare_job
+from poutine_label.pipeline.jobs import Job, prepare_job
 from poutine_label.pipeline.rows import frame_row
 from poutine_label.pipeline.sharding import Shard, stable_bucket
 from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
@@ -68,14 +68,59 @@ class FeedSpec:
     redo: Mapping[str, int] = field(default_factory=dict)  # flagged caption id -> next re-label number
 
 
-# Events (plain tuples travel cheaply through a multiprocessing queue):
-#   ("job", Job, frame_row)        a prepared frame to answer
-#   ("skipped", frame_row)         a frame that will not be asked (no future)
-#   ("done", frame_key)            a frame whose caption id is already stored
-#   ("issue", ReaderIssue)         bad input, reported and skipped
-#   ("end", worker_index)          a worker finished
-#   ("crash", worker_index, text)  a worker died with a traceback
-Event = tuple[Any, ...]
+# Events: small frozen dataclasses (picklable: they travel through the workers' queue and, with
+# ``--executor ray``, between Ray tasks). ``kind`` names each one in logs and outcome rows.
+@dataclass(frozen=True)
+class JobEvent:
+    """A prepared frame to answer, with its ``frames`` row."""
+
+    job: Job
+    frame_row: dict[str, Any]
+    kind: ClassVar[str] = "job"
+
+
+@dataclass(frozen=True)
+class SkippedEvent:
+    """A frame that will not be asked (no future), with its ``frames`` row and reason."""
+
+    frame_row: dict[str, Any]
+    kind: ClassVar[str] = "skipped"
+
+
+@dataclass(frozen=True)
+class DoneEvent:
+    """A frame whose caption id is already stored."""
+
+    frame_key: str
+    kind: ClassVar[str] = "done"
+
+
+@dataclass(frozen=True)
+class IssueEvent:
+    """Bad input, reported (and skipped, unless ``--strict``)."""
+
+    issue: ReaderIssue
+    kind: ClassVar[str] = "issue"
+
+
+@dataclass(frozen=True)
+class EndEvent:
+    """A worker finished (internal to :class:`Feeder`)."""
+
+    worker: int
+    kind: ClassVar[str] = "end"
+
+
+@dataclass(frozen=True)
+class CrashEvent:
+    """A worker died; ``text`` is its traceback."""
+
+    worker: int
+    text: str
+    kind: ClassVar[str] = "crash"
+
+
+Event = JobEvent | SkippedEvent | DoneEvent | IssueEvent | EndEvent | CrashEvent
 
 
 def _frame_row(frame: Frame, status: str, reason: str | None) -> dict[str, Any]:
@@ -112,7 +157,7 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
             # (which every worker sees).
             owner = _issue_owner(item)
             if not partitioned or (worker == 0 if owner is None else mine(owner)):
-                yield ("issue", item)
+                yield IssueEvent(item)
             continue
         key = str(item.key)
         if not spec.shard.owns(key):
@@ -120,12 +165,12 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
         if partitioned and not mine(item.key.scenario_id):
             continue
         if item.future_xy is None:
-            yield ("skipped", _frame_row(item, "skipped", NO_FUTURE_REASON))
+            yield SkippedEvent(_frame_row(item, "skipped", NO_FUTURE_REASON))
             continue
         try:
             template = load_prompt("annotation", item.prompt_variant)
         except UnknownVariantError as exc:  # the frame names a variant: that frame is bad input
-            yield ("issue", _frame_issue(item, f"{exc} ({exc.hint})"))
+            yield IssueEvent(_frame_issue(item, f"{exc} ({exc.hint})"))
             continue
         cid = caption_id(item, template, spec.schema_hash, spec.model, spec.sampling, spec.image_policy)
         base, redo = cid, spec.redo.get(cid, 0)
@@ -134,7 +179,7 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
                 item, template, spec.schema_hash, spec.model, spec.sampling, spec.image_policy, redo=redo
             )
         if cid in spec.done:
-            yield ("done", key)
+            yield DoneEvent(key)
             continue
         try:
             job = prepare_job(item, cid, spec.image_policy)
@@ -142,14 +187,14 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
             # the engine can be written.
             validate_job_columns(job.key, job.inputs)
         except InvalidValue as exc:
-            yield ("issue", _frame_issue(item, str(exc)))
+            yield IssueEvent(_frame_issue(item, str(exc)))
             continue
         except Exception as exc:  # a decoder may raise anything on bad bytes: one frame is lost
-            yield ("issue", _frame_issue(item, f"image preparation failed: {type(exc).__name__}: {exc}"))
+            yield IssueEvent(_frame_issue(item, f"image preparation failed: {type(exc).__name__}: {exc}"))
             continue
         if redo:
             job.redo, job.base_caption_id = redo, base
-        yield ("job", job, _frame_row(item, "queued", None))
+        yield JobEvent(job, _frame_row(item, "queued", None))
 
 
 def _frame_issue(frame: Frame, reason: str) -> ReaderIssue:
@@ -204,9 +249,9 @@ def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any, parent: in
     try:
         for event in frame_events(spec, worker, workers):
             out.put(event)
-        out.put(("end", worker))
+        out.put(EndEvent(worker))
     except BaseException:
-        out.put(("crash", worker, traceback.format_exc()))
+        out.put(CrashEvent(worker, traceback.format_exc()))
 
 
 class Feeder:
@@ -248,13 +293,13 @@ class Feeder:
                 ]
                 for i in dead:
                     running.discard(i)
-                    yield ("crash", i, f"feeder worker {i} exited with code {self._procs[i].exitcode}")
+                    yield CrashEvent(i, f"feeder worker {i} exited with code {self._procs[i].exitcode}")
                 continue
-            if event[0] == "end":
-                running.discard(event[1])
+            if isinstance(event, EndEvent):
+                running.discard(event.worker)
                 continue
-            if event[0] == "crash":
-                running.discard(event[1])
+            if isinstance(event, CrashEvent):
+                running.discard(event.worker)
             yield event
 
     def close(self) -> None:

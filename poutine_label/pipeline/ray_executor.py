@@ -66,7 +66,7 @@ from poutine_label.answers import Answer
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
 from poutine_label.pipeline.answering import AnswerStream
-from poutine_label.pipeline.feeder import FeedSpec, frame_events
+from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent, SkippedEvent, frame_events
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import issue_row
 from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport, _StopSignal
@@ -128,19 +128,17 @@ def _unpack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def encode_event(event: tuple[Any, ...]) -> dict[str, Any]:
+def encode_event(event: Event) -> dict[str, Any]:
     """A feeder event as a Ray Data row: its kind and the pickled event (images as PNG)."""
-    if event[0] == "job":
-        job: Job = event[1]
-        event = ("job", replace(job, messages=_pack_messages(job.messages)), event[2])
-    return {"kind": event[0], "payload": pickle.dumps(event, protocol=5)}
+    if isinstance(event, JobEvent):
+        event = replace(event, job=replace(event.job, messages=_pack_messages(event.job.messages)))
+    return {"kind": event.kind, "payload": pickle.dumps(event, protocol=5)}
 
 
-def decode_event(payload: bytes) -> tuple[Any, ...]:
+def decode_event(payload: bytes) -> Event:
     event = pickle.loads(payload)
-    if event[0] == "job":
-        job: Job = event[1]
-        event = ("job", replace(job, messages=_unpack_messages(job.messages)), event[2])
+    if isinstance(event, JobEvent):
+        event = replace(event, job=replace(event.job, messages=_unpack_messages(event.job.messages)))
     return event
 
 
@@ -156,7 +154,7 @@ def partition_events(
             checked = time.monotonic()
             if os.path.exists(stop_path):
                 return
-        if event[0] == "job":
+        if isinstance(event, JobEvent):
             if limit is not None and jobs >= limit:
                 return
             jobs += 1
@@ -228,19 +226,18 @@ class EngineActor:
         run_id = self.run.run_id
         for payload in batch["payload"]:
             event = decode_event(bytes(payload))
-            kind = event[0]
-            row: dict[str, Any] = {"kind": kind, "delta": {}}
-            if kind == "issue":
-                issue: ReaderIssue = event[1]
+            row: dict[str, Any] = {"kind": event.kind, "delta": {}}
+            if isinstance(event, IssueEvent):
+                issue: ReaderIssue = event.issue
                 row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
                 row["issue_text"] = str(issue)
                 if not self.config.strict:  # --strict: the driver stops at the first one
                     self.writer.add("frames", issue_row(issue, self.config.dataset, run_id))
-            elif kind == "skipped":
-                self.writer.add("frames", {**event[1], "run_id": run_id})
-            elif kind == "job":
-                job: Job = event[1]
-                self.writer.add("frames", {**event[2], "run_id": run_id})
+            elif isinstance(event, SkippedEvent):
+                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
+            elif isinstance(event, JobEvent):
+                job: Job = event.job
+                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
                 submitted = self.answering.submit(job)
                 row["delta"] = {"submitted": 1} if submitted else {"duplicates": 1}
                 if submitted:

@@ -59,7 +59,16 @@ from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.answering import AnswerStream
-from poutine_label.pipeline.feeder import NO_FUTURE_REASON, Feeder, FeedSpec
+from poutine_label.pipeline.feeder import (
+    NO_FUTURE_REASON,
+    CrashEvent,
+    DoneEvent,
+    Feeder,
+    FeedSpec,
+    IssueEvent,
+    JobEvent,
+    SkippedEvent,
+)
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import Provenance, caption_row, failure_row, issue_row
 from poutine_label.pipeline.sharding import Shard
@@ -393,9 +402,8 @@ class CaptionRun:
         try:
             with _StopSignal() as stop:
                 for event in feeder.events():
-                    kind = event[0]
-                    if kind == "issue":
-                        issue = event[1]
+                    if isinstance(event, IssueEvent):
+                        issue = event.issue
                         self.report.bad_input += 1
                         self.report.issues.append(str(issue))
                         if cfg.strict:
@@ -403,28 +411,28 @@ class CaptionRun:
                                 issue.file, issue.record, issue.reason, hint="drop --strict to skip bad input"
                             )
                         writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
-                    elif kind == "crash":
-                        raise FeederError(event[1], event[2])
-                    elif kind == "skipped":
+                    elif isinstance(event, CrashEvent):
+                        raise FeederError(event.worker, event.text)
+                    elif isinstance(event, SkippedEvent):
                         self.report.frames_seen += 1
                         self.report.skipped += 1
-                        writer.add("frames", {**event[1], "run_id": self.run_id})
-                    elif kind == "done":
+                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+                    elif isinstance(event, DoneEvent):
                         self.report.frames_seen += 1
                         self.report.already_done += 1
-                    elif kind == "job":
+                    elif isinstance(event, JobEvent):
                         if cfg.limit is not None and self.report.submitted >= cfg.limit:
                             break
                         self.report.frames_seen += 1
-                        writer.add("frames", {**event[2], "run_id": self.run_id})
-                        if answering.submit(event[1]):
+                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+                        if answering.submit(event.job):
                             self.report.submitted += 1
                         else:  # the same caption id is in flight (a frame listed twice)
                             self.report.duplicates += 1
                     answering.poll()
                     if stop.requested:
                         break
-                    if kind != "job":
+                    if not isinstance(event, JobEvent):
                         self._notify()
                 # Ctrl-C (once) or the end of the frames: nothing new is admitted, what is in
                 # flight is answered and written.
