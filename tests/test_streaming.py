@@ -27,26 +27,11 @@ from poutine_label.plugins import (
     GenerationResult,
     SamplingParams,
 )
+from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
 from poutine_label.store import CaptionStore
 
 VALID = {
-    "critical_objects": {
-        k: "no"
-        for k in (
-            "nearby_vehicle",
-            "pedestrian",
-            "cyclist",
-            "construction",
-            "traffic_element",
-            "weather_condition",
-            "road_hazard",
-            "emergency_vehicle",
-            "animal",
-            "special_vehicle",
-            "conflicting_vehicle",
-            "door_opening_vehicle",
-        )
-    },
+    "critical_objects": {k: "no" for k in CRITICAL_OBJECT_CLASSES},
     "explanation": "The road ahead is clear, so the expert keeps a steady speed in its lane.",
     "meta_behaviour": {"speed": "keep", "command": "lane_follow"},
 }

@@ -90,42 +90,44 @@ def require_ray() -> Any:
 
 
 # ----------------------------------------------------------------------------- events as rows
-def _pack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Copies of the messages with each PIL image as PNG bytes (``png``)."""
+def _map_parts(messages: list[dict[str, Any]], change: Any) -> list[dict[str, Any]]:
+    """Copies of the messages with ``change(part)`` applied to every content part."""
     out = []
     for message in messages:
         content = message.get("content")
         if not isinstance(content, list):
             out.append(message)
             continue
-        parts = []
-        for part in content:
-            image = part.get("image") if isinstance(part, dict) else None
-            if isinstance(image, Image.Image):
-                buffer = io.BytesIO()
-                image.save(buffer, format="PNG", compress_level=1)
-                part = {**part, "image": None, "png": buffer.getvalue()}
-            parts.append(part)
-        out.append({**message, "content": parts})
+        out.append(
+            {**message, "content": [change(part) if isinstance(part, dict) else part for part in content]}
+        )
     return out
+
+
+def _pack_part(part: dict[str, Any]) -> dict[str, Any]:
+    image = part.get("image")
+    if not isinstance(image, Image.Image):
+        return part
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG", compress_level=1)
+    return {**part, "image": None, "png": buffer.getvalue()}
+
+
+def _unpack_part(part: dict[str, Any]) -> dict[str, Any]:
+    if "png" not in part:
+        return part
+    image = Image.open(io.BytesIO(part["png"]))
+    image.load()
+    return {k: v for k, v in part.items() if k != "png"} | {"image": image}
+
+
+def _pack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Copies of the messages with each PIL image as PNG bytes (``png``): lossless."""
+    return _map_parts(messages, _pack_part)
 
 
 def _unpack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    out = []
-    for message in messages:
-        content = message.get("content")
-        if not isinstance(content, list):
-            out.append(message)
-            continue
-        parts = []
-        for part in content:
-            if isinstance(part, dict) and "png" in part:
-                image = Image.open(io.BytesIO(part["png"]))
-                image.load()
-                part = {k: v for k, v in part.items() if k != "png"} | {"image": image}
-            parts.append(part)
-        out.append({**message, "content": parts})
-    return out
+    return _map_parts(messages, _unpack_part)
 
 
 def encode_event(event: Event) -> dict[str, Any]:

@@ -243,6 +243,7 @@ class CaptionRun:
         self._engine: Engine | None = engine
         self._engine_info: dict[str, Any] = engine.info() if engine is not None else {}
         self._lock_paths: list[str] = []
+        self._prov: Provenance | None = None
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ stages
@@ -254,6 +255,12 @@ class CaptionRun:
         return self._engine
 
     def _provenance(self) -> Provenance:
+        """The same for every row of the run: built once, after the engine reported its revision."""
+        if self._prov is None:
+            self._prov = self._build_provenance()
+        return self._prov
+
+    def _build_provenance(self) -> Provenance:
         return Provenance(
             model=self.model["name"],
             model_revision=self._engine_info.get("revision") or self.model["revision"],
