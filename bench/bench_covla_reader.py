@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.root is not None:
         run(args.root, args.repeats)
         return
-    from poutine_label.synthetic.covla import SCENARIOS, write_covla_dataset
+    from poutine_label_covla.synthetic import SCENARIOS, write_covla_dataset
 
     scenarios = tuple(list(SCENARIOS)[i % len(SCENARIOS)] for i in range(args.clips))
     with tempfile.TemporaryDirectory(prefix="bench-covla-") as tmp:

@@ -25,7 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from poutine_label.synthetic.wod_e2e import SequenceSpec, write_wod_e2e_dataset
+from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
 
 PROFILES = ("straight", "left_turn", "decelerate", "accelerate", "right_turn")
 

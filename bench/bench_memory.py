@@ -18,9 +18,7 @@ import tempfile
 from pathlib import Path
 
 from poutine_label.synthetic.frames_jsonl import write_frames_jsonl_dataset
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution
+from poutine_label.testing.distributions import FAKE_ENGINE_SOURCE, install_distribution
 
 SCENARIOS = ("straight", "left_turn", "decelerate", "accelerate", "right_turn")
 

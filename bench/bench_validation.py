@@ -23,13 +23,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from poutine_label_wod_e2e import WodE2EReader
+from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
+
 from poutine_label.columns import validate_frame, validate_job_columns
 from poutine_label.frames import Frame
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import prepare_job
 from poutine_label.plugins import ReaderOptions
-from poutine_label.plugins.readers.wod_e2e import WodE2EReader
-from poutine_label.synthetic.wod_e2e import SequenceSpec, write_wod_e2e_dataset
 
 BENCH = "validation"
 

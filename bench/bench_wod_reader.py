@@ -37,12 +37,12 @@ from pathlib import Path
 from typing import Any
 
 import PIL
+from poutine_label_wod_e2e import WodE2EReader
+from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
 
 from poutine_label.frames import Frame
 from poutine_label.images import ImagePolicy, apply_resize
 from poutine_label.plugins import ReaderOptions
-from poutine_label.plugins.readers.wod_e2e import WodE2EReader
-from poutine_label.synthetic.wod_e2e import SequenceSpec, write_wod_e2e_dataset
 
 BENCH = "wod_reader"
 

@@ -21,8 +21,8 @@ to turn the ``ValueError`` of a bad frame into an issue naming its file and reco
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -194,8 +194,9 @@ class ReaderIssue:
     record: str
     reason: str
     key: str | None = None
-    # The scenario the issue belongs to, when it belongs to one (a clip, a sequence): worker
-    # processes split datasets by scenario, and only the owner of a scenario reports its issues.
+    # The scenario the issue belongs to, when the reader knows it and cannot list its scenarios
+    # (``Reader.scenarios`` returns None): each partition then reads the whole dataset, and only
+    # the owner of this scenario reports the issue. Readers that list their scenarios need not set it.
     scenario_id: str | None = None
 
     def __str__(self) -> str:
@@ -204,14 +205,6 @@ class ReaderIssue:
 
 
 FrameOrIssue = Frame | ReaderIssue
-
-
-def in_scenario(items: Iterable[FrameOrIssue], scenario_id: str) -> Iterator[FrameOrIssue]:
-    """``items`` with every issue tagged as belonging to ``scenario_id`` (see ``ReaderIssue``)."""
-    for item in items:
-        if isinstance(item, ReaderIssue) and item.scenario_id is None:
-            item = replace(item, scenario_id=scenario_id)
-        yield item
 
 
 def xy_list(arr: np.ndarray | None) -> list[list[float]] | None:

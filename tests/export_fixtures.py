@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from poutine_label_wod_e2e.synthetic import SequenceSpec, WodE2ETruth, write_wod_e2e_dataset
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
-from poutine_label.synthetic.wod_e2e import SequenceSpec, WodE2ETruth, write_wod_e2e_dataset
 
 SEQUENCES = (
     SequenceSpec("training", "straight", 0, 30),
@@ -59,7 +59,7 @@ def _run(root: Path, store: Path, *extra: str) -> dict[str, Any]:
 
 def run_scripted(root: Path, store: Path, *extra: str) -> dict[str, Any]:
     """``poutine-label run`` on a WOD-E2E root with the scripted engine; returns the report."""
-    from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall
+    from poutine_label.testing.distributions import FAKE_ENGINE_SOURCE, install_distribution, uninstall
 
     site = store.parent / f"site-{store.name}"
     install_distribution(
@@ -102,7 +102,7 @@ def wod_store_twice(factory: pytest.TempPathFactory) -> Path:
 
 def covla_dataset(factory: pytest.TempPathFactory) -> Path:
     if "covla" not in _CACHE:
-        from poutine_label.synthetic.covla import write_covla_dataset
+        from poutine_label_covla.synthetic import write_covla_dataset
 
         _CACHE["covla"] = write_covla_dataset(factory.mktemp("export-covla"), scenarios=("curve_left",)).root
     return _CACHE["covla"]

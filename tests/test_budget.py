@@ -72,8 +72,8 @@ def test_estimate_arithmetic():
 @pytest.mark.parametrize("reader", ["wod-e2e", "covla"])
 def test_dry_run_on_the_demo_data_of_both_readers(runner, reader, tiny_model_dir, tmp_path, monkeypatch):
     """The token budget of the readers' generated data, checked against the engine on one frame."""
-    from poutine_label.synthetic.covla import write_covla_dataset
-    from poutine_label.synthetic.wod_e2e import write_wod_e2e_dataset
+    from poutine_label_covla.synthetic import write_covla_dataset
+    from poutine_label_wod_e2e.synthetic import write_wod_e2e_dataset
 
     monkeypatch.setenv("POUTINE_LABEL_CACHE", str(tmp_path / "cache"))
     root = tmp_path / reader

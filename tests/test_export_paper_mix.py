@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 from export_fixtures import read_jsonl, run_scripted
+from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
 from poutine_label.images import smart_resize
 from poutine_label.store import CaptionStore
-from poutine_label.synthetic.wod_e2e import SequenceSpec, write_wod_e2e_dataset
 
 SEQUENCES = (
     SequenceSpec("training", "straight", 0, 199),
@@ -93,7 +93,7 @@ def test_training_pool_frames_need_no_history_and_show_the_three_front_cameras(c
 
 
 def test_covla_default_fraction_is_the_papers(tmp_path):
-    from poutine_label.synthetic.covla import write_covla_dataset
+    from poutine_label_covla.synthetic import write_covla_dataset
 
     root = write_covla_dataset(tmp_path / "covla", scenarios=("curve_left",)).root
     result = CliRunner().invoke(
@@ -125,7 +125,7 @@ def test_prompt_shows_each_image_w_x_h_under_the_budget(captioned, tmp_path):
         (nw, nh), (w, h) = (tuple(map(int, v.split("x"))) for v in (native, shown))
         assert max(w, h) == 256 and abs(w / h - nw / nh) < 0.01, line
 
-    from poutine_label.synthetic.covla import write_covla_dataset
+    from poutine_label_covla.synthetic import write_covla_dataset
 
     root = write_covla_dataset(tmp_path / "covla", scenarios=("curve_left",)).root
     result = CliRunner().invoke(app, ["prompt", "-d", "covla", "--root", str(root), "--format", "json"])

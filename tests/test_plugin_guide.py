@@ -28,7 +28,7 @@ def _blocks() -> tuple[str, str]:
 
 @pytest.fixture
 def guide_plugins(tmp_path):
-    from plugin_fixtures import install_distribution, uninstall
+    from poutine_label.testing.distributions import install_distribution, uninstall
 
     reader, engine = _blocks()
     site = tmp_path / "site"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-from plugin_fixtures import install_distribution, uninstall
 
 from poutine_label.errors import PluginError
 from poutine_label.plugins import (
@@ -14,6 +13,7 @@ from poutine_label.plugins import (
     get_reader,
     plugins,
 )
+from poutine_label.testing.distributions import install_distribution, uninstall
 
 
 def test_builtins_are_registered_through_entry_points():

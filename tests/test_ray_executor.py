@@ -19,13 +19,12 @@ import pytest
 
 pytest.importorskip("ray")
 
-from plugin_fixtures import FAKE_ENGINE_SOURCE, install_distribution, uninstall
-
 from poutine_label.cli.main import app
 from poutine_label.errors import DatasetError
 from poutine_label.pipeline import RunConfig, RunInterrupted, run
 from poutine_label.pipeline.ray_executor import decode_event, encode_event, engine_resources
 from poutine_label.store import CaptionStore
+from poutine_label.testing.distributions import FAKE_ENGINE_SOURCE, install_distribution, uninstall
 
 pytestmark = pytest.mark.slow
 

@@ -30,15 +30,10 @@ def demo_command(
         f"poutine-label inspect summary --store {store}",
         f"poutine-label export sft --store {store} --out {q(str(demo.export))}",
     ]
-    if demo.covla is not None:
+    for name, root in demo.datasets.items():
         lines.insert(
             1,
-            f"poutine-label run --dataset covla --root {q(str(demo.covla))} --store {store} --model {q(str(demo.model))}",
-        )
-    if demo.wod_e2e is not None:
-        lines.insert(
-            1,
-            f"poutine-label run --dataset wod-e2e --root {q(str(demo.wod_e2e))} --store {store} --model {q(str(demo.model))}",
+            f"poutine-label run --dataset {q(name)} --root {q(str(root))} --store {store} --model {q(str(demo.model))}",
         )
     out = stdout()
     for line in lines:

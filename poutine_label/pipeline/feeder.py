@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -128,15 +128,38 @@ def _frame_row(frame: Frame, status: str, reason: str | None) -> dict[str, Any]:
 
 
 def annotation_frames(
-    reader: Reader, split: str | None, scenario_filter: Callable[[str], bool] | None = None
+    reader: Reader, split: str | None, worker: int = 0, workers: int = 1
 ) -> Iterator[FrameOrIssue]:
-    """The frames ``run`` captions: of ``split``, else of the reader's default annotation splits
-    (WOD-E2E: ``training``, as the paper captioned; val's rated frames are GRPO prompts)."""
+    """The frames ``run`` captions, of partition ``worker`` of ``workers``: of ``split``, else of
+    the reader's default annotation splits (WOD-E2E: ``training``, as the paper captioned; val's
+    rated frames are GRPO prompts).
+
+    Each issue is yielded by exactly one partition. A reader that lists its scenarios reads only
+    this partition's (``iter_frames(split, scenarios=...)``), so every issue it yields is this
+    partition's own; partition 0 also asks for the issues that belong to no scenario
+    (``scenarios=()``). A reader that cannot list them is read whole by every partition: its frames
+    are kept by scenario, and its issues by the scenario they name (the reader's tag, else the
+    frame key's), or by partition 0 when they name none.
+    """
     for chosen in reader.default_annotation_splits(split):
-        if scenario_filter is not None and reader.supports_scenario_filter:
-            yield from reader.iter_frames(chosen, scenario_filter=scenario_filter)  # type: ignore[call-arg]
-        else:
+        if workers <= 1:
             yield from reader.iter_frames(chosen)
+            continue
+        listed = reader.scenarios(chosen)
+        if listed is None:
+            for item in reader.iter_frames(chosen):
+                owner = _issue_owner(item) if isinstance(item, ReaderIssue) else item.key.scenario_id
+                if (worker == 0) if owner is None else stable_bucket(owner, workers) == worker:
+                    yield item
+            continue
+        if worker == 0:
+            yield from reader.iter_frames(chosen, ())
+        mine = [s for s in listed if stable_bucket(s, workers) == worker]
+        if mine:
+            owned = set(mine)  # a reader that ignored the argument must not caption twice
+            for item in reader.iter_frames(chosen, mine):
+                if isinstance(item, ReaderIssue) or item.key.scenario_id in owned:
+                    yield item
 
 
 def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[Event]:
@@ -145,24 +168,12 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
     if options.image_policy is None:  # readers that decode video resize on decode to the run's sizes
         options = replace(options, image_policy=spec.image_policy)
     reader = open_reader(spec.dataset, spec.root, options)
-    partitioned = workers > 1
-
-    def mine(scenario: str) -> bool:
-        return stable_bucket(scenario, workers) == worker
-
-    for item in annotation_frames(reader, spec.split, mine if partitioned else None):
+    for item in annotation_frames(reader, spec.split, worker, workers):
         if isinstance(item, ReaderIssue):
-            # Exactly one worker reports an issue: the owner of its scenario (the reader may have
-            # skipped that scenario in the other workers), or worker 0 for a dataset-wide issue
-            # (which every worker sees).
-            owner = _issue_owner(item)
-            if not partitioned or (worker == 0 if owner is None else mine(owner)):
-                yield IssueEvent(item)
+            yield IssueEvent(item)
             continue
         key = str(item.key)
         if not spec.shard.owns(key):
-            continue
-        if partitioned and not mine(item.key.scenario_id):
             continue
         if item.future_xy is None:
             yield SkippedEvent(_frame_row(item, "skipped", NO_FUTURE_REASON))

@@ -32,6 +32,9 @@ from poutine_label.plugins.streaming import ChunkedStream, EngineStream
 READERS_GROUP = "poutine_label.readers"
 ENGINES_GROUP = "poutine_label.engines"
 OWN_DISTRIBUTION = "poutine-label"
+# The first-party distributions: the core and the readers under plugins/ (``POUTINE_LABEL_PLUGINS``
+# limits the others).
+FIRST_PARTY = frozenset({OWN_DISTRIBUTION, "poutine-label-covla", "poutine-label-wod-e2e"})
 
 
 # --------------------------------------------------------------------------------------------- readers
@@ -91,9 +94,6 @@ class Reader(ABC):
     annotation_splits: ClassVar[tuple[str, ...] | None] = None
     # the share of the training pool ``export sft`` selects by default (the paper: 0.2 WOD-E2E, 0.1 CoVLA).
     sft_fraction: ClassVar[float] = 1.0
-    # True when iter_frames accepts ``scenario_filter`` and skips other scenarios before reading
-    # them (worker processes then split a dataset by scenario without reading it N times).
-    supports_scenario_filter: ClassVar[bool] = False
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
@@ -106,12 +106,23 @@ class Reader(ABC):
         """Splits present under ``root``."""
 
     @abstractmethod
-    def iter_frames(self, split: str | None = None) -> Iterator[FrameOrIssue]:
-        """Annotation frames of one split (all splits when ``None``).
+    def iter_frames(
+        self, split: str | None = None, scenarios: Sequence[str] | None = None
+    ) -> Iterator[FrameOrIssue]:
+        """Annotation frames of one split (all splits when ``None``), and the issues met reading them.
 
-        A reader with ``supports_scenario_filter`` also takes a keyword ``scenario_filter``
-        (``Callable[[str], bool]``): scenarios for which it returns False are skipped unread.
+        ``scenarios`` partitions the work (feeder workers, Ray partitions), like a datasets
+        builder's split generators: given a list from :meth:`scenarios`, only those scenarios are
+        read (the others are skipped unread) and only their issues are yielded; given ``()``, only
+        the issues of the split that belong to no scenario (an unreadable shard or side file, an
+        empty dataset). A reader whose :meth:`scenarios` returns ``None`` is never passed one.
         """
+
+    def scenarios(self, split: str | None = None) -> list[str] | None:
+        """The scenario ids of ``split`` in reading order, listed without reading frames (from file
+        names or an index), or ``None`` (the default) when the reader cannot list them cheaply:
+        each feeder worker then reads the split whole and keeps its own scenarios' frames."""
+        return None
 
     def default_annotation_splits(self, split: str | None = None) -> list[str | None]:
         """The splits ``run`` walks: ``[split]`` when given, else the ``annotation_splits`` that are
@@ -131,6 +142,13 @@ class Reader(ABC):
     def resolve_image(self, ref: str) -> ImageSource:
         """Re-open an image by the ``ref`` its view carried (used by the report)."""
         raise NotImplementedError(f"{type(self).__name__} cannot resolve image refs")
+
+    @classmethod
+    def write_sample(cls, directory: Path) -> Path | None:
+        """Write a small synthetic dataset in this reader's on-disk format under ``directory`` and
+        return the ``--root`` to read it from (``poutine-label demo`` writes one per installed
+        reader), or None (the default) when the reader ships no generator."""
+        return None
 
 
 # --------------------------------------------------------------------------------------------- engines
@@ -231,7 +249,7 @@ class PluginInfo:
 
     @property
     def builtin(self) -> bool:
-        return self.distribution == OWN_DISTRIBUTION
+        return self.distribution in FIRST_PARTY
 
     def load(self) -> Any:
         try:
@@ -245,7 +263,7 @@ class PluginInfo:
 
 def _allowed(dist: str) -> bool:
     allow = os.environ.get("POUTINE_LABEL_PLUGINS")
-    if not allow or dist == OWN_DISTRIBUTION:
+    if not allow or dist in FIRST_PARTY:
         return True
     return dist in {d.strip() for d in allow.split(",") if d.strip()}
 

@@ -1,13 +1,19 @@
-"""The demo folder: synthetic datasets in the real layouts and a tiny random-weight checkpoint."""
+"""The demo folder: synthetic datasets in the real layouts and a tiny random-weight checkpoint.
+
+``frames-jsonl`` (the core's own reader) is always written; every other installed reader that
+ships a generator (:meth:`~poutine_label.plugins.Reader.write_sample`: the first-party CoVLA and
+WOD-E2E plugins do) writes its sample beside it.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from poutine_label.synthetic.covla import write_covla_dataset
+from poutine_label.plugins import READERS_GROUP, get_reader, iter_plugins
 from poutine_label.synthetic.frames_jsonl import write_frames_jsonl_dataset
-from poutine_label.synthetic.wod_e2e import write_wod_e2e_dataset
+
+CORE_READER = "frames-jsonl"
 
 
 @dataclass(frozen=True)
@@ -17,8 +23,8 @@ class Demo:
     model: Path
     store: Path
     export: Path
-    covla: Path | None = None
-    wod_e2e: Path | None = None
+    # reader name -> the --root of its sample (installed readers with a generator)
+    datasets: dict[str, Path] = field(default_factory=dict)
 
 
 def write_demo(directory: Path) -> Demo:
@@ -26,11 +32,13 @@ def write_demo(directory: Path) -> Demo:
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    frames = directory / "data" / "frames-jsonl"
+    frames = directory / "data" / CORE_READER
     write_frames_jsonl_dataset(frames)
-    covla = directory / "data" / "covla"
-    write_covla_dataset(covla)
-    wod_e2e = directory / "data" / "wod-e2e"
-    write_wod_e2e_dataset(wod_e2e)
+    datasets: dict[str, Path] = {}
+    for info in iter_plugins(READERS_GROUP):
+        if info.name != CORE_READER:
+            root = get_reader(info.name).write_sample(directory / "data" / info.name)
+            if root is not None:
+                datasets[info.name] = root
     model = build_tiny_qwen25vl(directory / "models" / "tiny-qwen2.5-vl-random")
-    return Demo(directory, frames, model, directory / "store", directory / "export", covla, wod_e2e)
+    return Demo(directory, frames, model, directory / "store", directory / "export", datasets)

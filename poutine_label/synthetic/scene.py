@@ -40,17 +40,17 @@ def render_scene(width: int, height: int, number: int, *, seed: int = 0, tint: i
         y = int(rng.integers(horizon, max(horizon + 1, height - h)))
         color = tuple(int(c) for c in rng.integers(30, 230, size=3))
         draw.rectangle([x, y, x + w, y + h], fill=color, outline=(0, 0, 0))
-    _stamp(img, number)
+    stamp_into(img, number)
     return img
 
 
-def _strip_geometry(width: int, height: int) -> tuple[int, float]:
+def strip_geometry(width: int, height: int) -> tuple[int, float]:
     return max(4, int(height * _STRIP_FRACTION)), width / STRIP_BITS
 
 
-def _stamp(img: Image.Image, number: int) -> None:
+def stamp_into(img: Image.Image, number: int) -> None:
     draw = ImageDraw.Draw(img)
-    strip_h, block_w = _strip_geometry(*img.size)
+    strip_h, block_w = strip_geometry(*img.size)
     for bit in range(STRIP_BITS):
         on = (number >> (STRIP_BITS - 1 - bit)) & 1
         x0 = round(bit * block_w)
@@ -62,7 +62,7 @@ def read_number(img: Image.Image) -> int:
     """The number stamped by :func:`render_scene`, read from the centre of each block."""
     gray = np.asarray(img.convert("L"), dtype=np.float64)
     height, width = gray.shape
-    strip_h, block_w = _strip_geometry(width, height)
+    strip_h, block_w = strip_geometry(width, height)
     y0, y1 = max(0, strip_h // 4), max(1, (3 * strip_h) // 4)
     value = 0
     for bit in range(STRIP_BITS):
@@ -80,5 +80,5 @@ def stamp_number(img: Image.Image, number: int) -> Image.Image:
     if not 0 <= number < 2**STRIP_BITS:
         raise ValueError(f"number must fit in {STRIP_BITS} bits")
     out = img.copy()
-    _stamp(out, number)
+    stamp_into(out, number)
     return out

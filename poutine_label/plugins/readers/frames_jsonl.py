@@ -31,7 +31,7 @@ the file, line and reason; the other lines are read as usual.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -116,7 +116,6 @@ class FrameRecord(_Record):
 
 class FramesJsonlReader(Reader):
     dataset_id = "frames_jsonl"
-    supports_scenario_filter = True
     description = "Your own data: frames.jsonl plus image files (documented layout)"
 
     def __init__(self, root: Path, options: Any = None) -> None:
@@ -174,17 +173,26 @@ class FramesJsonlReader(Reader):
             if isinstance(rec, dict) and (split is None or rec.get("split") == split)
         )
 
+    def scenarios(self, split: str | None = None) -> list[str] | None:
+        found: dict[str, None] = {}
+        for _, rec in self._records():
+            if isinstance(rec, dict) and (split is None or rec.get("split") == split):
+                found.setdefault(_scenario_name(rec), None)
+        return list(found)
+
     def iter_frames(
-        self, split: str | None = None, *, scenario_filter: Callable[[str], bool] | None = None
+        self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
+        wanted = None if scenarios is None else set(scenarios)
         for lineno, rec in self._records():
-            if isinstance(rec, ReaderIssue):
-                yield rec
+            if isinstance(rec, ReaderIssue):  # a line with no readable scenario: the file's issue
+                if wanted is None or not wanted:
+                    yield rec
                 continue
             if split is not None and rec.get("split") != split:
                 continue
-            if scenario_filter is not None and not scenario_filter(_scenario_name(rec)):
-                continue
+            if wanted is not None and _scenario_name(rec) not in wanted:
+                continue  # another partition's record: its images are not even looked at
             try:
                 yield self._frame(FrameRecord.model_validate(rec), lineno)
             except ValidationError as exc:
@@ -199,8 +207,6 @@ class FramesJsonlReader(Reader):
             f"line {lineno}",
             reason,
             key=_key_hint(self.dataset, rec),
-            # the name the scenario filter saw, so that the worker that owns it reports it
-            scenario_id=_scenario_name(rec),
         )
 
     def _frame(self, rec: FrameRecord, lineno: int) -> Frame:

@@ -25,8 +25,8 @@ from google.protobuf.message import DecodeError
 from poutine_label.frames import CameraCalibration
 from poutine_label.geometry import WaymoCamera
 from poutine_label.images import open_image
-from poutine_label.plugins.readers.wod_e2e import proto
-from poutine_label.plugins.readers.wod_e2e.tfrecord import RecordError, RecordHeader, pread_exact, read_data
+from poutine_label_wod_e2e import proto
+from poutine_label_wod_e2e.tfrecord import RecordError, RecordHeader, pread_exact, read_data
 
 HEAD_BYTES = 16 << 10  # name, calibrations and the first image tag sit in the first few KB
 

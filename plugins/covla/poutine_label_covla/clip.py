@@ -28,7 +28,7 @@ from pathlib import Path
 from PIL import Image
 
 from poutine_label.images import Resize, apply_resize
-from poutine_label.plugins.readers.covla.video import (
+from poutine_label_covla.video import (
     DecodeStats,
     Kept,
     MediaError,

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from poutine_label_wod_e2e import proto, records, tfrecord
+from poutine_label_wod_e2e.tfrecord import RecordError, encode_record, masked_crc32c
 
 from poutine_label.geometry import WaymoCamera, camera_from_json
-from poutine_label.plugins.readers.wod_e2e import proto, records, tfrecord
-from poutine_label.plugins.readers.wod_e2e.tfrecord import RecordError, encode_record, masked_crc32c
 
 # ------------------------------------------------------------------------------- TFRecord framing
 

@@ -36,11 +36,11 @@ import numpy as np
 from PIL import Image
 
 from poutine_label.frames import FUTURE_TIMES_S, IMAGE_WINDOW_S, PAST_TIMES_S
-from poutine_label.plugins.readers.wod_e2e import proto
-from poutine_label.plugins.readers.wod_e2e.reader import CAMERAS, WINDOW
-from poutine_label.plugins.readers.wod_e2e.tfrecord import encode_record
 from poutine_label.synthetic.motion import SCENARIO_PROFILES, GlobalPath
 from poutine_label.synthetic.scene import render_scene, stamp_number
+from poutine_label_wod_e2e import proto
+from poutine_label_wod_e2e.reader import CAMERAS, WINDOW
+from poutine_label_wod_e2e.tfrecord import encode_record
 
 SHARD_PREFIXES = {
     "training": "training_202504031202_202504151040.tfrecord",

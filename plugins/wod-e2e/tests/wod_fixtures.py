@@ -7,9 +7,8 @@ import struct
 from pathlib import Path
 
 import pytest
-
-from poutine_label.plugins.readers.wod_e2e.tfrecord import FOOTER_SIZE, HEADER_SIZE, encode_record
-from poutine_label.synthetic.wod_e2e import WodE2ETruth, annotation_indices, write_wod_e2e_dataset
+from poutine_label_wod_e2e.synthetic import WodE2ETruth, annotation_indices, write_wod_e2e_dataset
+from poutine_label_wod_e2e.tfrecord import FOOTER_SIZE, HEADER_SIZE, encode_record
 
 _SESSION: dict[str, WodE2ETruth] = {}
 

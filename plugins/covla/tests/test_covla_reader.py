@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from poutine_label_covla.synthetic import INTRINSIC, CovlaTruth, write_covla_dataset
 
 from poutine_label.cli.main import app
 from poutine_label.errors import ConfigError
@@ -15,7 +16,6 @@ from poutine_label.frames import Frame, ReaderIssue
 from poutine_label.images import ImagePolicy
 from poutine_label.plugins import ReaderOptions, open_reader
 from poutine_label.prompts import render_annotation_prompt
-from poutine_label.synthetic.covla import INTRINSIC, CovlaTruth, write_covla_dataset
 from poutine_label.synthetic.scene import read_number
 
 CM = 0.01

@@ -1,4 +1,10 @@
-"""Install throwaway distributions with entry points, to exercise real plugin discovery."""
+"""Install throwaway distributions with entry points, to exercise real plugin discovery in tests.
+
+``install_distribution`` writes a dist-info with entry points (and modules) into a folder on
+``sys.path``, so a plugin is found exactly as an installed one; ``FAKE_ENGINE_SOURCE`` is the
+``scripted`` engine, which answers schema-valid captions by a deterministic policy (options
+``mode``, ``fail_after``, ``delay_s``, ...), for end-to-end runs without a model.
+"""
 
 from __future__ import annotations
 

@@ -42,7 +42,7 @@ from PIL import Image
 
 from poutine_label.frames import FUTURE_TIMES_S, PAST_TIMES_S
 from poutine_label.synthetic.motion import GlobalPath, MotionProfile
-from poutine_label.synthetic.scene import STRIP_BITS, _stamp, _strip_geometry, render_scene
+from poutine_label.synthetic.scene import STRIP_BITS, render_scene, stamp_into, strip_geometry
 
 FPS = 20
 WIDTH, HEIGHT = 1928, 1208
@@ -242,7 +242,7 @@ class _Frames:
         self.background = render_scene(WIDTH, HEIGHT, 0, seed=seed)
         yuv = av.VideoFrame.from_image(self.background).reformat(format="yuv420p").to_ndarray()
         self.yuv = np.ascontiguousarray(yuv)
-        self.strip_h, self.block_w = _strip_geometry(WIDTH, HEIGHT)
+        self.strip_h, self.block_w = strip_geometry(WIDTH, HEIGHT)
 
     def _shift(self, i: int) -> int:
         return (i * 4) % WIDTH
@@ -272,7 +272,7 @@ class _Frames:
             np.roll(np.asarray(self.background), self._shift(i), axis=1) if i else np.asarray(self.background)
         )
         img = Image.fromarray(np.ascontiguousarray(arr))
-        _stamp(img, self.number_base + i)
+        stamp_into(img, self.number_base + i)
         return img
 
 

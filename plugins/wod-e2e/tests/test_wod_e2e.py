@@ -8,15 +8,15 @@ import os
 import numpy as np
 import pytest
 import wod_fixtures
+from poutine_label_wod_e2e import CAMERAS, index
+from poutine_label_wod_e2e.synthetic import CAMERA_SIZES, CLUSTERS
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
 from poutine_label.frames import Frame, ReaderIssue
 from poutine_label.images import ImagePolicy, Resize
 from poutine_label.plugins import ReaderOptions, open_reader
-from poutine_label.plugins.readers.wod_e2e import CAMERAS, index
 from poutine_label.synthetic.scene import read_number
-from poutine_label.synthetic.wod_e2e import CAMERA_SIZES, CLUSTERS
 
 
 @pytest.fixture(scope="session")

@@ -25,8 +25,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from poutine_label.plugins.readers.wod_e2e.records import name_hint, summarize
-from poutine_label.plugins.readers.wod_e2e.tfrecord import (
+from poutine_label_wod_e2e.records import name_hint, summarize
+from poutine_label_wod_e2e.tfrecord import (
     HEADER_SIZE,
     RecordError,
     read_header,

@@ -39,7 +39,7 @@ decodes to more frames than the states file has fails every image load (the alig
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Generator, Iterator
+from collections.abc import Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -56,16 +56,15 @@ from poutine_label.frames import (
     ImageSource,
     ReaderIssue,
     View,
-    in_scenario,
 )
 from poutine_label.images import FileImage, Resize
 from poutine_label.plugins import Reader, ReaderOptions
-from poutine_label.plugins.readers.covla.camera import FRONT, calibration_from_record
-from poutine_label.plugins.readers.covla.clip import ClipFrameImage, ClipFrames
-from poutine_label.plugins.readers.covla.intent import TURN_THRESHOLD_RAD, derive_intent
-from poutine_label.plugins.readers.covla.jsonstream import FrameRecords, read_frame_records
-from poutine_label.plugins.readers.covla.layout import FULL, Layout, Scene, discover
-from poutine_label.plugins.readers.covla.trajectory import (
+from poutine_label_covla.camera import FRONT, calibration_from_record
+from poutine_label_covla.clip import ClipFrameImage, ClipFrames
+from poutine_label_covla.intent import TURN_THRESHOLD_RAD, derive_intent
+from poutine_label_covla.jsonstream import FrameRecords, read_frame_records
+from poutine_label_covla.layout import FULL, Layout, Scene, discover
+from poutine_label_covla.trajectory import (
     FPS,
     FUTURE_FRAMES,
     PAST_FRAMES,
@@ -73,7 +72,7 @@ from poutine_label.plugins.readers.covla.trajectory import (
     reconstruct,
     usable_trajectory,
 )
-from poutine_label.plugins.readers.covla.video import (
+from poutine_label_covla.video import (
     ArchiveFrameImage,
     DecodeStats,
     MediaError,
@@ -115,7 +114,6 @@ class _Prepared:
 
 class CovlaReader(Reader):
     dataset_id: ClassVar[str] = DATASET
-    supports_scenario_filter: ClassVar[bool] = True
     # Training frames have the annotation frames' inputs (the front camera at t = -1.0, -0.5, 0 s,
     # the rebuilt past and future), so ``purpose`` changes only the stride the caller asks and when
     # a clip is decoded (training: before its frames are yielded, so lost frames are ReaderIssues).
@@ -152,24 +150,41 @@ class CovlaReader(Reader):
     def splits(self) -> list[str]:
         return [SPLIT]
 
+    def scenarios(self, split: str | None = None) -> list[str] | None:
+        if split not in (None, SPLIT):
+            return []
+        try:
+            layout = discover(self.root, self.layout_option, self.mini_source)
+        except (FileNotFoundError, ValueError):
+            return []  # iter_frames(split, ()) reports why
+        return [scene.scenario_id for scene in layout.scenes]
+
     def iter_frames(
-        self, split: str | None = None, *, scenario_filter: Callable[[str], bool] | None = None
+        self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
         if split not in (None, SPLIT):
             return
+        wanted = None if scenarios is None else set(scenarios)
         try:
             layout = discover(self.root, self.layout_option, self.mini_source)
         except (FileNotFoundError, ValueError) as exc:
-            yield ReaderIssue(str(self.root), "", str(exc))
+            if not wanted:
+                yield ReaderIssue(str(self.root), "", str(exc))
             return
-        if not layout.scenes:
+        if not layout.scenes and not wanted:
             yield ReaderIssue(
                 str(self.root), "", "no CoVLA scenes found (no states/*.jsonl and no videos or images)"
             )
         for scene in layout.scenes:
-            if scenario_filter is not None and not scenario_filter(scene.scenario_id):
-                continue  # another worker's clip: not even its states file is read
-            yield from in_scenario(self._scene(layout, scene), scene.scenario_id)
+            if wanted is not None and scene.scenario_id not in wanted:
+                continue  # another partition's clip: not even its states file is read
+            yield from self._scene(layout, scene)
+
+    @classmethod
+    def write_sample(cls, directory: Path) -> Path | None:
+        from poutine_label_covla.synthetic import write_covla_dataset
+
+        return write_covla_dataset(directory).root
 
     def resolve_image(self, ref: str) -> ImageSource:
         rel, _, fragment = ref.partition("#")

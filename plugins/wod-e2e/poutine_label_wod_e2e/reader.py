@@ -40,7 +40,7 @@ import json
 import math
 import os
 from collections import OrderedDict, defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,11 +57,10 @@ from poutine_label.frames import (
     RatedTrajectory,
     ReaderIssue,
     View,
-    in_scenario,
 )
 from poutine_label.images import Resize, decode_image_bytes
 from poutine_label.plugins import Reader, ReaderOptions
-from poutine_label.plugins.readers.wod_e2e.index import (
+from poutine_label_wod_e2e.index import (
     SPLITS,
     DatasetIndex,
     IndexEntry,
@@ -72,9 +71,9 @@ from poutine_label.plugins.readers.wod_e2e.index import (
     discover_shards,
     load_index,
 )
-from poutine_label.plugins.readers.wod_e2e.proto import INTENT_NAMES
-from poutine_label.plugins.readers.wod_e2e.records import ParsedRecord, parse_record, split_context_name
-from poutine_label.plugins.readers.wod_e2e.tfrecord import RecordError, read_record
+from poutine_label_wod_e2e.proto import INTENT_NAMES
+from poutine_label_wod_e2e.records import ParsedRecord, parse_record, split_context_name
+from poutine_label_wod_e2e.tfrecord import RecordError, read_record
 
 DATASET = "wod_e2e"
 FRAME_HZ = 10
@@ -189,7 +188,6 @@ def image_ref(shard_name: str, offset: int, camera: str) -> str:
 
 # ------------------------------------------------------------------------------- the reader
 class WodE2EReader(Reader):
-    supports_scenario_filter = True
     dataset_id = DATASET
     native_stride_s = 1.0 / FRAME_HZ
     annotation_splits = (
@@ -260,25 +258,48 @@ class WodE2EReader(Reader):
         return self._clusters, None
 
     # ---------------------------------------------------------------- frames
+    def scenarios(self, split: str | None = None) -> list[str] | None:
+        sequences, _ = _group(self.index(split).entries)
+        return [seq_id for split_name in SPLITS for seq_id in sorted(sequences[split_name])]
+
     def iter_frames(
-        self, split: str | None = None, *, scenario_filter: Callable[[str], bool] | None = None
+        self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
+        wanted = None if scenarios is None else set(scenarios)
         index = self.index(split)
         clusters, cluster_issue = self._cluster_map()
-        if cluster_issue is not None:
+        if cluster_issue is not None and not wanted:
             yield cluster_issue
         sequences, duplicates = _group(index.entries)
+        listed = {seq_id for seqs in sequences.values() for seq_id in seqs}
+
+        def ours(issue: ReaderIssue) -> bool:
+            """An issue goes with the sequence it names when that sequence is listed, else with ``()``."""
+            if wanted is None:
+                return True
+            try:
+                seq_id = FrameKey.parse(issue.key).scenario_id if issue.key else None
+            except ValueError:
+                seq_id = None
+            return seq_id in wanted if seq_id in listed else not wanted
+
         for split_name in SPLITS:
             problems = sorted((p for p in index.problems if p.shard.split == split_name), key=_shard_order)
             for p in problems:
-                yield ReaderIssue(*_where(p), p.reason, key=self._key_hint(split_name, p.name))
-            yield from duplicates[split_name]
+                issue = ReaderIssue(*_where(p), p.reason, key=self._key_hint(split_name, p.name))
+                if ours(issue):
+                    yield issue
+            yield from (d for d in duplicates[split_name] if ours(d))
             for seq_id, frames in sorted(sequences[split_name].items()):
-                if scenario_filter is not None and not scenario_filter(seq_id):
+                if wanted is not None and seq_id not in wanted:
                     continue
-                yield from in_scenario(
-                    self._sequence(split_name, seq_id, frames, clusters.get(seq_id)), seq_id
-                )
+                yield from self._sequence(split_name, seq_id, frames, clusters.get(seq_id))
+
+    @classmethod
+    def write_sample(cls, directory: Path) -> Path | None:
+        from poutine_label_wod_e2e.synthetic import write_wod_e2e_dataset
+
+        return write_wod_e2e_dataset(directory).root
 
     def count_frames(self, split: str | None = None) -> int | None:
         """Annotation frames ``iter_frames`` will yield (or report as bad input), from the index alone.

@@ -8,6 +8,6 @@ pass per clip, resized on decode), :mod:`.camera` (calibration and overlay proje
 ``shared/reference/covla.md``; see ``README.md`` next to this file for the user-facing summary.
 """
 
-from poutine_label.plugins.readers.covla.reader import CovlaReader
+from poutine_label_covla.reader import CovlaReader
 
 __all__ = ["CovlaReader"]

@@ -6,17 +6,10 @@ import math
 
 import numpy as np
 import pytest
-
-from poutine_label.plugins.readers.covla.camera import calibration_from_record, overlay_pixels
-from poutine_label.plugins.readers.covla.intent import derive_intent, final_heading
-from poutine_label.plugins.readers.covla.jsonstream import flatten, iter_objects, read_frame_records, unwrap
-from poutine_label.plugins.readers.covla.trajectory import (
-    ChainError,
-    hop_yaw,
-    reconstruct,
-    usable_trajectory,
-)
-from poutine_label.synthetic.covla import (
+from poutine_label_covla.camera import calibration_from_record, overlay_pixels
+from poutine_label_covla.intent import derive_intent, final_heading
+from poutine_label_covla.jsonstream import flatten, iter_objects, read_frame_records, unwrap
+from poutine_label_covla.synthetic import (
     INTRINSIC,
     SCENARIOS,
     CovlaClipTruth,
@@ -24,6 +17,13 @@ from poutine_label.synthetic.covla import (
     trajectory_points,
     tutorial_extrinsic,
 )
+from poutine_label_covla.trajectory import (
+    ChainError,
+    hop_yaw,
+    reconstruct,
+    usable_trajectory,
+)
+
 from poutine_label.synthetic.motion import GlobalPath
 
 N_FRAMES = 240
@@ -253,9 +253,9 @@ def test_the_generators_camera_is_the_tutorials():
 # --------------------------------------------------------------------------------------------- video
 def test_a_video_cut_part_way_decodes_every_frame_before_the_cut(tmp_path):
     import av
+    from poutine_label_covla.synthetic import _Frames, write_video
+    from poutine_label_covla.video import VideoClip
 
-    from poutine_label.plugins.readers.covla.video import VideoClip
-    from poutine_label.synthetic.covla import _Frames, write_video
     from poutine_label.synthetic.scene import read_number
 
     frames = _Frames(seed=3, number_base=500)

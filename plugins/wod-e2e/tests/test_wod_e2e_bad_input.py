@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 import wod_fixtures
+from poutine_label_wod_e2e import proto
+from poutine_label_wod_e2e.tfrecord import HEADER_SIZE
 from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
 from poutine_label.frames import Frame, ReaderIssue
 from poutine_label.plugins import open_reader
-from poutine_label.plugins.readers.wod_e2e import proto
-from poutine_label.plugins.readers.wod_e2e.tfrecord import HEADER_SIZE
 
 
 @pytest.fixture(scope="session")
