@@ -40,7 +40,7 @@ spec = DatasetSpec("wod-e2e", Path(root))
 if mode == "grid":  # the 1 Hz annotation grid, every frame selected: the pool of before
     object.__setattr__(spec, "open_training_pool", lambda max_size: (spec.open(max_size, stride_s=1.0), 1.0))
 t0 = time.perf_counter()
-summary = export_sft(Path(out), spec, None, fraction=0.2 if mode == "native" else 1.0)
+summary = export_sft(Path(out), spec, None, format="swift", fraction=0.2 if mode == "native" else 1.0)
 elapsed = time.perf_counter() - t0
 d = summary["datasets"]["wod-e2e"]
 print(json.dumps({"elapsed_s": elapsed, "pool": d["pool_frames"], "samples": summary["samples"],

@@ -87,7 +87,8 @@ def _pil_count(images) -> int:
 def test_sft_format_loads_and_renders_with_one_image_block_per_image(fmt, sft_exports, tiny_model_dir):
     out, summaries = sft_exports
     summary = summaries[fmt]
-    assert summary["files"] == [SFT_FILES[fmt]] and summary["cot"] > 0 and summary["trajectory"] > 0
+    extra = ["dataset_info.json"] if fmt == "llamafactory" else []  # the writer's extra file
+    assert summary["files"] == [SFT_FILES[fmt], *extra] and summary["cot"] > 0 and summary["trajectory"] > 0
     ds = _load(out / SFT_FILES[fmt])
     assert len(ds) == summary["samples"]
     proc = processor(tiny_model_dir)

@@ -2,8 +2,11 @@
 
 Both walk a dataset scenario by scenario (:mod:`~poutine_label.export.source`), build neutral
 samples (:mod:`~poutine_label.export.samples`), validate them, and hand them to one trainer
-format (:mod:`~poutine_label.export.formats`). Files appear only when every record passed; a
-summary of what was selected is returned and recorded in the export folder's ``export.json``.
+format (:mod:`~poutine_label.export.formats`). Files appear only when every record passed; then
+the format writes the files its trainer needs beside them (a reward module, a dataset registry:
+:meth:`FormatWriter.extra_files`). Nothing here names a format: the format is the caller's
+choice (the CLI's default) and everything format-specific lives in its writer. A summary of what
+was selected is returned and recorded in the export folder's ``export.json``.
 """
 
 from __future__ import annotations
@@ -29,21 +32,6 @@ from poutine_label.store import CaptionStore
 
 MANIFEST = "export.json"
 DEFAULT_CAPTION_SHARE = 0.5  # the paper: "captions accompanied half of the selected frames"
-
-SWIFT_PLUGIN = '''"""ms-swift reward plugin: swift rlhf --external_plugins THIS_FILE --reward_funcs rfs traj_format"""
-from swift.rewards import orms
-
-from poutine_label.rewards import CombinedReward, FormatReward, RFSReward
-
-orms["rfs"] = RFSReward  # clip((RFS - 4) / 6, 0, 1) from the rfs_* columns
-orms["traj_format"] = FormatReward  # 1 for exactly five [x, y] waypoints (swift's own "format" is another)
-orms["rfs_total"] = CombinedReward  # both in one function
-'''
-VERL_REWARD = '''"""verl reward: custom_reward_function.path=THIS_FILE custom_reward_function.name=compute_score"""
-from poutine_label.rewards import compute_score
-
-__all__ = ["compute_score"]
-'''
 
 
 @dataclass(frozen=True)
@@ -90,6 +78,17 @@ def _write_all(writers: dict[str, FormatWriter], parts: dict[str, list[Sample]])
     return {split: writer.commit().name for split, writer in writers.items()}
 
 
+def _extra_files(
+    writer_cls: type[FormatWriter], out_dir: Path, task: str, written: list[FormatWriter], taken: set[str]
+) -> dict[str, str]:
+    """The format's files beside the records, by role; a role may not hide a record file's entry."""
+    extras = writer_cls.extra_files(out_dir, task, written)
+    clash = sorted(set(extras) & taken)
+    if clash:
+        raise TypeError(f"{writer_cls.__name__}.extra_files returned the roles {clash} of record files")
+    return extras
+
+
 def _built(stats: WalkStats, frame: Frame, build: Callable[..., Sample], *args: Any) -> Sample | None:
     """A sample, or None when one of its images does not decode (named in the summary's issues)."""
     try:
@@ -106,7 +105,7 @@ def export_sft(
     spec: DatasetSpec,
     store: CaptionStore | None = None,
     *,
-    format: str = "swift",
+    format: str,
     name: str = "sft",
     splits: list[str] | None = None,
     fraction: float | None = None,
@@ -188,6 +187,7 @@ def export_sft(
         writer.abort()
         raise
     path = writer.close()
+    extras = _extra_files(writer_cls, out_dir, "sft", [writer], set())
     selected = counts["cot"] + counts["trajectory"]
     outside = captions.count_outside(datasets, chosen_splits, pool_keys_captioned)
     per_dataset = {
@@ -209,7 +209,7 @@ def export_sft(
         "task": "sft",
         "format": format,
         "name": name,
-        "files": [path.name],
+        "files": [path.name, *extras.values()],
         "dataset": spec.dataset,
         "root": str(spec.root),
         "splits": chosen_splits,
@@ -297,7 +297,7 @@ def export_grpo(
     out_dir: Path,
     spec: DatasetSpec,
     *,
-    format: str = "trl",
+    format: str,
     name: str = "grpo",
     splits: list[str] | None = None,
     held_out: int = 0,
@@ -345,14 +345,9 @@ def export_grpo(
     parts = {"train": [s for k, v in by_scenario.items() if k not in held for s in v]}
     if held:
         parts["heldout"] = [s for k, v in by_scenario.items() if k in held for s in v]
-    files = _write_all(
-        {split: writer_cls(out_dir, f"{name}-{split}", "grpo", split) for split in parts}, parts
-    )
-    helper = {"swift": ("swift_rfs_plugin.py", SWIFT_PLUGIN), "verl": ("verl_reward.py", VERL_REWARD)}
-    if format in helper:
-        file_name, text = helper[format]
-        (out_dir / file_name).write_text(text, encoding="utf-8")
-        files["reward"] = file_name
+    writers = {split: writer_cls(out_dir, f"{name}-{split}", "grpo", split) for split in parts}
+    files = _write_all(writers, parts)
+    files |= _extra_files(writer_cls, out_dir, "grpo", list(writers.values()), set(files))
     all_samples = [s for v in parts.values() for s in v]
     summary = {
         "task": "grpo",

@@ -33,7 +33,7 @@ def writer_class(name: str, task: str) -> type[FormatWriter]:
     if task not in cls.tasks:
         other = [n for n, w in WRITERS.items() if task in w.tasks]
         hint = f"formats for {task}: {', '.join(other)}"
-        if name == "llamafactory" and task == "grpo":
-            hint = "LLaMA-Factory has no GRPO trainer; " + hint
+        if task in cls.missing_tasks:
+            hint = f"{cls.missing_tasks[task]}; {hint}"
         raise ConfigError(f"the {name} format does not take {task} samples", hint=hint)
     return cls

@@ -3,6 +3,11 @@
 A writer converts each :class:`~poutine_label.export.samples.Sample` into its trainer's record,
 checks the record, and appends it to a temporary file that is renamed into place on success; a
 record that fails a check aborts the export and nothing half-written is left behind.
+
+Files a trainer needs beside the records (a reward module to point it at, a dataset registry that
+names the record files) come from the writer class too: :meth:`FormatWriter.extra_files` runs once
+per export, after every record file is in place, and returns what it wrote by role for the
+summary. The exporter only calls the interface; it knows no format by name.
 """
 
 from __future__ import annotations
@@ -81,11 +86,14 @@ class FormatWriter(ABC):
     tasks: ClassVar[frozenset[str]]
     extension: ClassVar[str]
     description: ClassVar[str] = ""
+    # why a task is not in ``tasks``, for the error that refuses it (task -> reason)
+    missing_tasks: ClassVar[Mapping[str, str]] = {}
 
     def __init__(self, out_dir: Path, stem: str, task: str, split: str = "train") -> None:
         if task not in self.tasks:
             raise ValueError(f"{self.name} does not take {task} samples")
         self.out_dir = Path(out_dir)
+        self.stem = stem
         self.task = task
         self.split = split  # the export's own split: "train", or "heldout" for GRPO
         self.path = self.out_dir / f"{stem}{self.extension}"
@@ -138,6 +146,17 @@ class FormatWriter(ABC):
     def verify(self, path: Path) -> None:  # noqa: B027 - optional read-back check
         """Re-read the written file where the storage itself can change records (Parquet)."""
 
+    @classmethod
+    def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
+        """Write the files the trainer needs beside the records; return ``{role: file name}``.
+
+        Called once per export of ``task`` into ``out_dir``, after the record files of
+        ``written`` (this export's writers, committed) are in place, so a file can name them. Names
+        are relative to ``out_dir``; the summary lists them under their role (``reward`` for a
+        reward module), so a role must not be a split name. Nothing by default.
+        """
+        return {}
+
     def abort(self) -> None:
         """Drop the temporary file (the error that caused the abort is the one worth reporting)."""
         try:
@@ -146,6 +165,14 @@ class FormatWriter(ABC):
             pass
         finally:
             self.tmp.unlink(missing_ok=True)
+
+
+def write_text_file(path: Path, text: str) -> Path:
+    """Write ``text`` through a temporary file renamed into place (no half-written file is left)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
 
 
 class JsonLinesWriter(FormatWriter):

@@ -8,16 +8,19 @@ is the ``dataset_dir`` (LLaMA-Factory joins them with ``media_dir``, default ``d
 
 LLaMA-Factory *drops* a row whose turns are out of order with only a warning, and raises on an
 image count mismatch mid-training, so both are checked here. It has no GRPO trainer.
+
+The entry is written by :meth:`LlamaFactoryWriter.extra_files` once the JSON file is in place, and
+listed in the summary's ``files``.
 """
 
 from __future__ import annotations
 
 import json
-import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from poutine_label.export.formats.base import FormatWriter, check_string_record
+from poutine_label.export.formats.base import FormatWriter, check_string_record, write_text_file
 from poutine_label.export.samples import ExportError, Sample
 
 DATASET_INFO = "dataset_info.json"
@@ -46,10 +49,7 @@ def register(out_dir: Path, name: str, file_name: str) -> Path:
     if path.is_file():
         info = json.loads(path.read_text(encoding="utf-8"))
     info[name] = dataset_info_entry(file_name)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(info, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return write_text_file(path, json.dumps(info, indent=2, ensure_ascii=False) + "\n")
 
 
 class LlamaFactoryWriter(FormatWriter):
@@ -57,10 +57,10 @@ class LlamaFactoryWriter(FormatWriter):
     tasks = frozenset({"sft"})
     extension = ".json"
     description = "LLaMA-Factory: sharegpt JSON + dataset_info.json entry (dataset_dir = the export folder)"
+    missing_tasks: ClassVar[Mapping[str, str]] = {"grpo": "LLaMA-Factory has no GRPO trainer"}
 
     def __init__(self, out_dir: Path, stem: str, task: str, split: str = "train") -> None:
         super().__init__(out_dir, stem, task, split)
-        self.stem = stem
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._fh = self.tmp.open("w", encoding="utf-8")
         self._fh.write("[")
@@ -82,7 +82,9 @@ class LlamaFactoryWriter(FormatWriter):
             self._fh.write("\n]\n")
             self._fh.close()
 
-    def commit(self) -> Path:
-        path = super().commit()
-        register(self.out_dir, self.stem, path.name)
-        return path
+    @classmethod
+    def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
+        """Each written file's entry in ``dataset_info.json``, named by its stem (``--name``)."""
+        for writer in written:
+            register(out_dir, writer.stem, writer.path.name)
+        return {"dataset_info": DATASET_INFO}

@@ -6,13 +6,23 @@ GRPO rows are the prompt only (system + user; swift drops a trailing assistant t
 extra columns, which ms-swift hands to every reward function as keyword lists: the RFS inputs are
 prefixed ``rfs_`` because swift's preprocessor renames columns such as ``label``, ``system`` or
 ``images``; ``solution`` (the top-rated trajectory as text) is a name swift keeps for GRPO.
+
+A GRPO export also writes ``swift_rfs_plugin.py``, the reward plugin ``swift rlhf
+--external_plugins`` loads (it registers :mod:`poutine_label.rewards`' functions as ``orms``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from poutine_label.export.formats.base import JsonLinesWriter, check_string_record
+from poutine_label.export.formats.base import (
+    FormatWriter,
+    JsonLinesWriter,
+    check_string_record,
+    write_text_file,
+)
 from poutine_label.export.samples import ExportError, Sample
 
 SFT_COLUMNS = {"messages", "images", "frame_key"}
@@ -25,6 +35,17 @@ GRPO_COLUMNS = SFT_COLUMNS | {
     "frame_index",
     "category",
 }
+
+REWARD_FILE = "swift_rfs_plugin.py"
+REWARD_SOURCE = '''"""ms-swift reward plugin: swift rlhf --external_plugins THIS_FILE --reward_funcs rfs traj_format"""
+from swift.rewards import orms
+
+from poutine_label.rewards import CombinedReward, FormatReward, RFSReward
+
+orms["rfs"] = RFSReward  # clip((RFS - 4) / 6, 0, 1) from the rfs_* columns
+orms["traj_format"] = FormatReward  # 1 for exactly five [x, y] waypoints (swift's own "format" is another)
+orms["rfs_total"] = CombinedReward  # both in one function
+'''
 
 
 def grpo_columns(sample: Sample) -> dict[str, Any]:
@@ -63,3 +84,11 @@ class SwiftWriter(JsonLinesWriter):
         expected = GRPO_COLUMNS if self.task == "grpo" else SFT_COLUMNS
         if set(record) != expected:
             raise ExportError(key, f"ms-swift columns {sorted(record)} differ from {sorted(expected)}")
+
+    @classmethod
+    def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
+        """GRPO: the reward plugin, once per export (it names no file)."""
+        if task != "grpo":
+            return {}
+        write_text_file(Path(out_dir) / REWARD_FILE, REWARD_SOURCE)
+        return {"reward": REWARD_FILE}

@@ -9,17 +9,21 @@ reads, and ``extra_info`` a dict (verl writes ``num_turns`` into it) with the lo
 
 SFT rows are verl's multi-turn SFT shape: ``messages`` (string content with ``<image>`` tags) +
 ``images``, from the same Parquet layout.
+
+A GRPO export also writes ``verl_reward.py``, the module ``custom_reward_function.path`` names
+(it re-exports :func:`poutine_label.rewards.compute_score`).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 
-from poutine_label.export.formats.base import FormatWriter, check_string_record
+from poutine_label.export.formats.base import FormatWriter, check_string_record, write_text_file
 from poutine_label.export.formats.parquet import (
     IMAGES_FEATURE,
     IMAGES_TYPE,
@@ -33,6 +37,12 @@ from poutine_label.export.formats.parquet import (
 from poutine_label.export.samples import ExportError, Sample
 
 ABILITY = "driving"
+REWARD_FILE = "verl_reward.py"
+REWARD_SOURCE = '''"""verl reward: custom_reward_function.path=THIS_FILE custom_reward_function.name=compute_score"""
+from poutine_label.rewards import compute_score
+
+__all__ = ["compute_score"]
+'''
 EXTRA_INFO_TYPE = pa.struct(
     [
         ("split", pa.string()),
@@ -129,3 +139,11 @@ class VerlWriter(FormatWriter):
 
     def _finish(self) -> None:
         self.sink.close()
+
+    @classmethod
+    def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
+        """GRPO: the reward module, once per export (it names no file)."""
+        if task != "grpo":
+            return {}
+        write_text_file(Path(out_dir) / REWARD_FILE, REWARD_SOURCE)
+        return {"reward": REWARD_FILE}
