@@ -84,3 +84,35 @@ def test_the_guides_reader_and_engines_run_through_the_cli(guide_plugins, engine
     assert "frames.json [record 3]" in report["issues"][0] and "speed_mps" in report["issues"][0]
     keys = {r[0] for r in CaptionStore.open(store).connect().sql("SELECT frame_key FROM captions").fetchall()}
     assert keys == {f"my_fleet/train/drive-1/{i}" for i in range(3)}
+
+
+def test_the_guides_plugins_pass_the_contract_kit(guide_plugins, tmp_path):
+    from poutine_label.plugins import EngineConfig
+    from poutine_label.testing import check_engine, check_reader
+
+    report = check_reader("my-fleet", _dataset(tmp_path / "data"))
+    assert (report.frames, report.issues, report.scenarios) == (3, 1, None)
+    for name in ("my-server", "my-streaming"):
+        engine = get_engine(name)(EngineConfig("m"))
+        try:
+            assert len(check_engine(engine).results) == 3
+        finally:
+            engine.close()
+
+
+def test_the_contract_kit_catches_a_reader_that_breaks_the_partition_rule(guide_plugins, tmp_path):
+    """A reader that lists scenarios but ignores the ``scenarios`` argument would caption every
+    frame once per partition: the kit names it."""
+    from poutine_label.testing import ContractError, check_reader
+
+    cls = get_reader("my-fleet")
+
+    class Careless(cls):  # lists its scenarios, then reads everything anyway
+        def scenarios(self, split=None):
+            return ["drive-1", "drive-2"]
+
+        def iter_frames(self, split=None, scenarios=None):
+            return super().iter_frames(split)
+
+    with pytest.raises(ContractError, match="another scenario|issues of the scenario groups"):
+        check_reader(Careless(_dataset(tmp_path / "data")))
