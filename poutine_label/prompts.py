@@ -109,6 +109,45 @@ class UnknownVariantError(ConfigError):
     """A frame or option names a prompt variant the prompt folder does not have."""
 
 
+@lru_cache(maxsize=8)
+def shipped_variants(name: str) -> dict[str, tuple[str, dict[str, str]]]:
+    """The variants of prompt ``name`` that installed readers ship (``Reader.prompt_variants``), as
+    ``{variant: (reader, variables)}``. Two readers shipping one variant name differently is an
+    error naming both."""
+    from poutine_label.plugins import READERS_GROUP, iter_plugins
+
+    found: dict[str, tuple[str, dict[str, str]]] = {}
+    for info in iter_plugins(READERS_GROUP):
+        shipped = getattr(info.load(), "prompt_variants", {}).get(name, {})
+        for variant, variables in shipped.items():
+            values = {str(k): str(v) for k, v in dict(variables).items()}
+            if variant in found and found[variant][1] != values:
+                raise ConfigError(
+                    f"prompt {name!r}: readers {found[variant][0]!r} and {info.name!r} both ship a "
+                    f"variant {variant!r}, with different text",
+                    hint="rename one of the variants",
+                )
+            found[variant] = (info.name, values)
+    return found
+
+
+def variant_variables(
+    name: str, variant: str, variants: dict[str, Any], manifest_path: Path
+) -> dict[str, str]:
+    """A variant's variables: from the prompt folder's ``prompt.toml``, else from the reader that
+    ships it (so a new reader needs no edit of the shared prompt folder). ``UnknownVariantError``
+    when neither has it."""
+    if variant in variants:
+        return {str(k): str(v) for k, v in dict(variants[variant]).items()}
+    shipped = shipped_variants(name)
+    if variant in shipped:
+        return dict(shipped[variant][1])
+    raise UnknownVariantError(
+        f"prompt {name!r} has no variant {variant!r}",
+        hint=f"variants in {manifest_path}: {sorted(variants)}; shipped by readers: {sorted(shipped)}",
+    )
+
+
 @lru_cache(maxsize=32)
 def load_prompt(
     name: str = "annotation", variant: str = "default", directory: str | None = None
@@ -118,18 +157,13 @@ def load_prompt(
     if not manifest_path.is_file():
         raise ConfigError(f"prompt {name!r}: {manifest_path} not found", hint="check POUTINE_LABEL_PROMPTS")
     manifest = tomllib.loads(manifest_path.read_text(encoding="utf-8"))
-    variants: dict[str, dict[str, str]] = manifest.get("variants", {})
-    if variant not in variants:
-        raise UnknownVariantError(
-            f"prompt {name!r} has no variant {variant!r}",
-            hint=f"variants in {manifest_path}: {sorted(variants)}",
-        )
+    variables = variant_variables(name, variant, manifest.get("variants", {}), manifest_path)
     return PromptTemplate(
         name=name,
         variant=variant,
         system_source=(base / manifest["system"]).read_text(encoding="utf-8"),
         user_source=(base / manifest["user"]).read_text(encoding="utf-8"),
-        variables=dict(variants[variant]),
+        variables=variables,
         decimals=int(manifest.get("decimals", 2)),
         directory=base,
     )

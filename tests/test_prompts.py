@@ -93,3 +93,107 @@ def test_unknown_variant_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="no variant 'nope'"):
         load_prompt("annotation", "nope")
+
+
+NIGHT_READER = '''
+from poutine_label.plugins.readers.frames_jsonl import FramesJsonlReader
+
+
+class NightReader(FramesJsonlReader):
+    """frames-jsonl with its own prompt variant, shipped by the reader (no edit of prompts/)."""
+
+    prompt_variants = {
+        "annotation": {"night": {"scenario_kind": "night-time driving scenarios", "image_kind": "infrared images"}},
+        "sft": {"night": {"image_input": "3 infrared frames from the last second"}},
+    }
+'''
+
+
+@pytest.fixture
+def night_reader(tmp_path):
+    from poutine_label.prompts import shipped_variants
+    from poutine_label.testing.distributions import install_distribution, uninstall
+
+    site = tmp_path / "site"
+    install_distribution(
+        site, "night-fleet", {"poutine_label.readers": {"night-fleet": "night_reader:NightReader"}},
+        {"night_reader": NIGHT_READER},
+    )  # fmt: skip
+    shipped_variants.cache_clear()
+    load_prompt.cache_clear()
+    yield site
+    uninstall(site)
+    shipped_variants.cache_clear()
+    load_prompt.cache_clear()
+
+
+def test_a_reader_ships_its_own_prompt_variant(night_reader):
+    from poutine_label.export.sft import load_sft_prompts
+
+    night = load_prompt("annotation", "night")
+    system = night.render_system()
+    assert "night-time driving scenarios" in system and "infrared images" in system
+    # the paper's text around the two phrases is the default variant's
+    default = load_prompt("annotation", "default").render_system()
+    assert (
+        system.replace("night-time driving scenarios", "driving scenarios").replace(
+            "infrared images", "multi-view images"
+        )
+        == default
+    )
+    assert night.hash not in {load_prompt("annotation", v).hash for v in ("default", "covla")}
+    load_sft_prompts.cache_clear()
+    try:
+        assert "3 infrared frames from the last second" in load_sft_prompts("night").cot_system
+    finally:
+        load_sft_prompts.cache_clear()
+
+
+def test_a_run_captions_frames_of_a_shipped_variant(
+    night_reader, demo_dataset, tmp_path, runner, scripted_engine
+):
+    import json
+    import shutil
+
+    from poutine_label.cli.main import app
+    from poutine_label.store import CaptionStore
+
+    root = tmp_path / "night"
+    shutil.copytree(demo_dataset.root, root)
+    lines = (root / "frames.jsonl").read_text(encoding="utf-8").splitlines()
+    (root / "frames.jsonl").write_text(
+        "\n".join(json.dumps({**json.loads(line), "prompt_variant": "night"}) for line in lines) + "\n",
+        encoding="utf-8",
+    )
+    args = ["run", "-d", "night-fleet", "--root", str(root), "--store", str(tmp_path / "store")]
+    result = runner.invoke(app, [*args, "-e", "scripted", "-m", "m", "--workers", "0", "--format", "json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["captions"] > 0 and report["bad_input"] == 0, report
+    variants = (
+        CaptionStore.open(tmp_path / "store")
+        .connect()
+        .sql("SELECT DISTINCT prompt_variant FROM captions")
+        .fetchall()
+    )
+    assert variants == [("night",)]
+
+
+def test_two_readers_shipping_one_variant_differently_is_an_error(night_reader, tmp_path):
+    from poutine_label.errors import ConfigError
+    from poutine_label.prompts import shipped_variants
+    from poutine_label.testing.distributions import install_distribution, uninstall
+
+    other = NIGHT_READER.replace("infrared images", "thermal images").replace("NightReader", "OtherReader")
+    site = tmp_path / "site2"
+    install_distribution(
+        site, "other-fleet", {"poutine_label.readers": {"other-fleet": "other_reader:OtherReader"}},
+        {"other_reader": other},
+    )  # fmt: skip
+    shipped_variants.cache_clear()
+    load_prompt.cache_clear()
+    try:
+        with pytest.raises(ConfigError, match=r"night-fleet.*other-fleet|other-fleet.*night-fleet"):
+            load_prompt("annotation", "night")
+    finally:
+        uninstall(site)

@@ -23,8 +23,7 @@ from typing import Any
 import jinja2
 import numpy as np
 
-from poutine_label.errors import ConfigError
-from poutine_label.prompts import format_xy, intent_text
+from poutine_label.prompts import format_xy, intent_text, variant_variables
 from poutine_label.resources import prompts_dir
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
 
@@ -71,21 +70,15 @@ def _environment() -> jinja2.Environment:
 
 @lru_cache(maxsize=8)
 def load_sft_prompts(variant: str = "default") -> SftPrompts:
-    """The ``prompts/sft`` templates for a reader's prompt variant (``default`` or ``covla``)."""
+    """The ``prompts/sft`` templates for a reader's prompt variant (``default``, ``covla``, or one
+    the reader ships: :func:`~poutine_label.prompts.variant_variables`)."""
     base = prompts_dir() / "sft"
     manifest = tomllib.loads((base / "prompt.toml").read_text(encoding="utf-8"))
-    variants = manifest.get("variants", {})
-    if variant not in variants:
-        raise ConfigError(
-            f"prompts/sft has no variant {variant!r}",
-            hint=f"add [variants.{variant}] to {base / 'prompt.toml'} (variants: {', '.join(sorted(variants))})",
-        )
+    variables = variant_variables("sft", variant, manifest.get("variants", {}), base / "prompt.toml")
     env = _environment()
 
     def render(name: str) -> str:
-        return env.from_string((base / manifest[name]).read_text(encoding="utf-8")).render(
-            **variants[variant]
-        )
+        return env.from_string((base / manifest[name]).read_text(encoding="utf-8")).render(**variables)
 
     return SftPrompts(
         variant=variant,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import metadata
@@ -94,6 +94,11 @@ class Reader(ABC):
     annotation_splits: ClassVar[tuple[str, ...] | None] = None
     # the share of the training pool ``export sft`` selects by default (the paper: 0.2 WOD-E2E, 0.1 CoVLA).
     sft_fraction: ClassVar[float] = 1.0
+    # prompt variants the reader ships, for frames whose ``prompt_variant`` the prompt folder lacks:
+    # {prompt name ("annotation", "sft"): {variant: {template variable: text}}}. The annotation
+    # prompt's variables are ``scenario_kind`` and ``image_kind``, the SFT prompts' ``image_input``
+    # (``prompts/*/prompt.toml``); a shipped variant is hashed into caption ids like any other.
+    prompt_variants: ClassVar[Mapping[str, Mapping[str, Mapping[str, str]]]] = {}
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)

@@ -7,9 +7,11 @@ WOD-E2E plugins do) writes its sample beside it.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from poutine_label.errors import MissingExtraError
 from poutine_label.plugins import READERS_GROUP, get_reader, iter_plugins
 from poutine_label.synthetic.frames_jsonl import write_frames_jsonl_dataset
 
@@ -30,6 +32,9 @@ class Demo:
 def write_demo(directory: Path) -> Demo:
     from poutine_label.synthetic.tiny_qwen import build_tiny_qwen25vl
 
+    for package in ("torch", "transformers", "tokenizers"):  # the tiny model, before any data is written
+        if importlib.util.find_spec(package) is None:
+            raise MissingExtraError(package, "transformers")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     frames = directory / "data" / CORE_READER

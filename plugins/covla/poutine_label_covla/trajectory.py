@@ -17,7 +17,7 @@ and its finite-difference error grows with curvature and speed change. The overl
 exactly the rotation between the two ego frames the data defines, and uses 35 points spread over
 several metres. On the generator's clips (exact up to the 1e-6 m rounding of the files) the
 rebuilt past and future match the known path to 3e-7 m on the straight with speed changes and
-4e-6 m on the curves, at every frame (``tests/test_covla_units.py``); a central-difference tangent
+4e-6 m on the curves, at every frame (``plugins/covla/tests/test_covla_units.py``); a central-difference tangent
 in its place gives 2.1 mm on the same curve, from the heading error alone. When the car stands still over an overlap there is no extent
 to measure a rotation from; the hop then takes the direction in which the earlier frame's path
 arrived (the tangent, with its slip-angle error), or no rotation if the car did not move at all.
