@@ -60,7 +60,7 @@ class ChunkOnlyEngine(Engine):
     description = "generate(chunk)-only view of another engine (benchmarks)"
 
     def __init__(self, engine: Engine) -> None:
-        super().__init__(engine.config)
+        super().__init__(EngineConfig(engine.config.model))  # the options are the wrapped engine's
         self.engine = engine
 
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:

@@ -11,7 +11,9 @@ from poutine_label.plugins import plugins
 FAKE_ENGINE_SOURCE = '''
 """A scripted engine for tests: answers from a deterministic policy, counts its calls."""
 import json
+from pydantic import Field
 from poutine_label.plugins import Engine, GenerationResult
+from poutine_label.plugins.options import PluginOptions
 
 VALID = {
     "critical_objects": {k: "no" for k in (
@@ -24,25 +26,39 @@ VALID = {
 CALLS = []
 
 
+class ScriptedOptions(PluginOptions):
+    mode: str = Field("valid", description="valid, garbage, length or flaky answers")
+    fail_after: int = Field(-1, description="raise an EngineError after this many requests (-1: never)")
+    delay_s: float = Field(0.0, ge=0, description="sleep per request")
+    wait_for: str | None = Field(None, description="block each call until this file exists")
+    # answer options (audit tests)
+    explanation: str = Field(VALID["explanation"], description="the answer's explanation")
+    explanation_hot: str | None = Field(None, description="the explanation at temperature > 0")
+    yes: list[str] = Field([], description="critical objects answered yes")
+    speed: str | None = Field(None, description="the answer's meta_behaviour.speed")
+    command: str | None = Field(None, description="the answer's meta_behaviour.command")
+
+
 class ScriptedEngine(Engine):
     description = "test engine with scripted answers"
+    Options = ScriptedOptions
 
     def __init__(self, config):
         super().__init__(config)
-        self.mode = config.options.get("mode", "valid")
-        self.fail_after = int(config.options.get("fail_after", "-1"))
-        self.delay_s = float(config.options.get("delay_s", "0"))
-        self.wait_for = config.options.get("wait_for")  # block each call until this file exists
+        opts = self.options
+        self.mode = opts.mode
+        self.fail_after = opts.fail_after
+        self.delay_s = opts.delay_s
+        self.wait_for = opts.wait_for
         self.calls = 0
-        # answer options (audit tests): explanation, explanation_hot (at temperature > 0), yes=a,b, speed, command
         self.answer = json.loads(json.dumps(VALID))
         for key in ("speed", "command"):
-            if key in config.options:
-                self.answer["meta_behaviour"][key] = config.options[key]
-        for name in filter(None, config.options.get("yes", "").split(",")):
+            if getattr(opts, key) is not None:
+                self.answer["meta_behaviour"][key] = getattr(opts, key)
+        for name in opts.yes:
             self.answer["critical_objects"][name] = "yes"
-        self.answer["explanation"] = config.options.get("explanation", VALID["explanation"])
-        self.hot = config.options.get("explanation_hot")
+        self.answer["explanation"] = opts.explanation
+        self.hot = opts.explanation_hot
 
     def generate(self, requests):
         from poutine_label.errors import EngineError

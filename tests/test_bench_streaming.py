@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from poutine_label.answers import validate_answer
+from poutine_label.errors import ConfigError
 from poutine_label.plugins import EngineConfig, GenerationRequest, SamplingParams
 from poutine_label.plugins.streaming import AsyncStream
 from poutine_label.synthetic.batch_engine import (
@@ -72,7 +73,7 @@ def test_latency_is_fixed_per_request_id_and_skewed() -> None:
 
 
 def test_bad_options_are_refused() -> None:
-    with pytest.raises(ValueError, match="bad simulated engine options"):
+    with pytest.raises(ConfigError, match="engine SimulatedBatchEngine: option slots='0' must be >= 1"):
         engine(slots="0")
 
 

@@ -62,7 +62,7 @@ def requests(n, max_tokens=16, texts=None):
 
 
 def engine(model, *urls, **opts):
-    options = {"endpoint": ",".join(urls), "backoff_s": "0.01", **{k: str(v) for k, v in opts.items()}}
+    options = {"endpoints": ",".join(urls), "backoff_s": "0.01", **{k: str(v) for k, v in opts.items()}}
     return OpenAIEngine(EngineConfig(str(model), options))
 
 
@@ -78,7 +78,7 @@ def test_bad_options_are_config_errors():
     with pytest.raises(ConfigError, match="at least one endpoint"):
         OpenAIEngine(EngineConfig("m", {}))
     with pytest.raises(ConfigError, match="not an http"):
-        OpenAIEngine(EngineConfig("m", {"endpoint": "ftp://x"}))
+        OpenAIEngine(EngineConfig("m", {"endpoints": "ftp://x"}))
 
 
 def test_default_in_flight_is_twice_the_slots():
@@ -294,7 +294,11 @@ def test_api_key_is_sent_but_never_recorded(server, tiny_model_dir, tmp_path, mo
                 limit=2,
                 retry=RetryPolicy(1),
                 sampling=SamplingParams(max_tokens=24),
-                engine_options={"endpoint": proxy.url, "api_key_env": "POUTINE_TEST_KEY", "concurrency": "2"},
+                engine_options={
+                    "endpoints": proxy.url,
+                    "api_key_env": "POUTINE_TEST_KEY",
+                    "concurrency": "2",
+                },
             )
         )
     finally:
@@ -327,13 +331,13 @@ def test_a_dead_endpoint_stops_the_run_and_the_next_run_resumes(
     )
     try:
         with pytest.raises(EngineError, match="requests in a row failed in the engine"):
-            run(RunConfig(**cfg, engine_options={"endpoint": dead.url, "max_retries": "1"}))
+            run(RunConfig(**cfg, engine_options={"endpoints": dead.url, "max_retries": "1"}))
     finally:
         dead.close()
     assert CaptionStore.open(store).done_ids() == set()
     live = FaultyProxy(server)
     try:
-        report = run(RunConfig(**cfg, engine_options={"endpoint": live.url}))
+        report = run(RunConfig(**cfg, engine_options={"endpoints": live.url}))
     finally:
         live.close()
     assert report.captions + report.failures == 2 and report.already_done == 0

@@ -84,3 +84,32 @@ def test_the_guides_reader_and_engines_run_through_the_cli(guide_plugins, engine
     assert "frames.json [record 3]" in report["issues"][0] and "speed_mps" in report["issues"][0]
     keys = {r[0] for r in CaptionStore.open(store).connect().sql("SELECT frame_key FROM captions").fetchall()}
     assert keys == {f"my_fleet/train/drive-1/{i}" for i in range(3)}
+
+
+def test_the_guides_options_are_converted_and_refused_by_the_core(guide_plugins, tmp_path, runner):
+    root = _dataset(tmp_path / "data")
+    (root / "frames.json").rename(root / "other.json")
+    store = tmp_path / "store"
+
+    def run(engine: str, *opts: str):
+        args = ["run", "--dataset", "my-fleet", "--root", str(root), "--store", str(store), "--workers", "0"]
+        args += [
+            "--engine",
+            engine,
+            "--model",
+            "m",
+            "--format",
+            "json",
+            "--reader-opt",
+            "frames_file=other.json",
+        ]
+        return runner.invoke(app, [*args, *opts])
+
+    result = run("my-server", "--engine-opt", "in_flight=2")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["captions"] == 3
+    # Refused before the run starts, although every frame is captioned already.
+    bad = run("my-server", "--engine-opt", "in_flight=0")
+    assert bad.exit_code == 1 and "engine my-server: option in_flight='0' must be >= 1" in bad.output
+    streaming = run("my-streaming", "--engine-opt", "in_flight=2")
+    assert streaming.exit_code == 1 and "engine my-streaming: unknown option 'in_flight'" in streaming.output

@@ -37,16 +37,21 @@ REPO = Path(__file__).resolve().parents[1]
 KILLABLE_SOURCE = """
 import os
 import time
-from ray_scripted_mod import ScriptedEngine
+from ray_scripted_mod import ScriptedEngine, ScriptedOptions
+
+
+class KillableOptions(ScriptedOptions):
+    pid_dir: str
+    block_after: int
 
 
 class KillableEngine(ScriptedEngine):
+    Options = KillableOptions
+
     def __init__(self, config):
-        options = dict(config.options)
-        self.pid_dir = options.pop("pid_dir")
-        self.block_after = int(options.pop("block_after"))
-        config.options = options
         super().__init__(config)
+        self.pid_dir = self.options.pid_dir
+        self.block_after = self.options.block_after
 
     def generate(self, requests):
         killed = os.path.join(self.pid_dir, "killed")

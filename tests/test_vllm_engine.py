@@ -139,7 +139,7 @@ def test_explicit_options_override_the_preset_and_cli_strings_are_coerced() -> N
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"batch_size": "4"}, "unknown vllm engine option"),
+        ({"batch_size": "4"}, "engine vllm: unknown option 'batch_size'"),
         ({"preset": "72b-int3"}, "not a known preset"),
         ({"tensor_parallel_size": "two"}, "not an integer"),
         ({"tensor_parallel_size": "0"}, ">= 1"),

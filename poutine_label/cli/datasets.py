@@ -22,10 +22,14 @@ app = typer.Typer(help="Dataset reader plugins: list them, dump a dataset's fram
 @app.command("list")
 def list_datasets(
     fmt: Annotated[OutputFormat, typer.Option("--format", help="table or json")] = OutputFormat.table,
+    options: Annotated[
+        bool,
+        typer.Option("--options", help="also every reader option (--reader-opt): type, default, meaning"),
+    ] = False,
 ) -> None:
-    """List the dataset readers and the distribution each comes from."""
+    """List the dataset readers and the distribution each comes from (with --options, their options)."""
     columns = ["name", "dataset_id", "distribution", "version", "description"]
-    emit_plugins(READERS_GROUP, "dataset readers", columns, fmt, "dataset_id", "description")
+    emit_plugins(READERS_GROUP, "dataset readers", columns, fmt, "dataset_id", "description", options=options)
 
 
 @app.command("dump")

@@ -70,7 +70,10 @@ def run_command(
         list[str] | None, typer.Option("--engine-opt", help="engine option KEY=VALUE")
     ] = None,
     endpoint: Annotated[
-        list[str] | None, typer.Option("--endpoint", help="openai engine: base URL of a server (repeatable)")
+        list[str] | None,
+        typer.Option(
+            "--endpoint", help="openai engine: base URL of a server (repeatable; its endpoints option)"
+        ),
     ] = None,
     reader_opt: Annotated[
         list[str] | None, typer.Option("--reader-opt", help="reader option KEY=VALUE")
@@ -201,8 +204,12 @@ def run_command(
     if unknown:
         raise ConfigError(f"--redo accepts 'failed' and 'flagged', got {sorted(unknown)}")
     engine_options = parse_kv(engine_opt, "--engine-opt")
-    if endpoint:
-        engine_options["endpoint"] = ",".join(endpoint)
+    if endpoint:  # sugar for the openai engine's `endpoints` option
+        if "endpoints" in engine_options:
+            raise ConfigError(
+                "--endpoint and --engine-opt endpoints= both name the endpoints", hint="use one of the two"
+            )
+        engine_options["endpoints"] = ",".join(endpoint)
     config = RunConfig(
         dataset=dataset,
         root=root,

@@ -310,7 +310,9 @@ def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, 
             remote_args_fn = partial(placement_group_strategy, vllm.gpus)
             gpus = 0.0
     elif config.engine == "transformers":
-        device = str(options.get("device", "auto")).strip().lower() or "auto"
+        from poutine_label.plugins.engines.transformers_engine import TransformersOptions  # imports no torch
+
+        device = TransformersOptions.parse(options).device
         gpus = 1.0 if device.startswith("cuda") or (device == "auto" and cluster_gpus >= 1) else 0.0
     else:
         gpus = 0.0

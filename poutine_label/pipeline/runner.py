@@ -78,6 +78,7 @@ from poutine_label.plugins import (
     ReaderOptions,
     SamplingParams,
     get_engine,
+    get_reader,
     open_reader,
 )
 from poutine_label.schemas import answer_token_budget, published_schema, schema_hash
@@ -87,6 +88,14 @@ from poutine_label.store.locks import LockScope, RunLocks, acquire_run_locks, de
 __all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport", "run"]
 
 VERSION_PACKAGES = ("vllm", "transformers", "torch", "xgrammar", "pyarrow", "duckdb")
+
+
+def _option_text(value: Any) -> str:
+    """An engine option as the run record keeps it: as the user wrote it on the command line (a
+    list or dict given from Python as JSON, which the engine's options model reads back)."""
+    if isinstance(value, list | tuple | dict):
+        return json.dumps(list(value) if isinstance(value, tuple) else value)
+    return str(value)
 
 
 @dataclass
@@ -131,7 +140,7 @@ class RunConfig:
             "split": self.split,
             "limit": self.limit,
             "strict": self.strict,
-            "engine_options": {k: str(v) for k, v in self.engine_options.items()},
+            "engine_options": {k: _option_text(v) for k, v in self.engine_options.items()},
             "reader_options": self.reader_options.to_json(),
             "sampling": self.sampling.to_json(),
             "retry": self.retry.to_json(),
@@ -487,9 +496,18 @@ class RunInterrupted(KeyboardInterrupt):
         self.report = report
 
 
+def check_plugin_options(config: RunConfig) -> None:
+    """Convert the engine's and the reader's options through their declared models before the
+    run touches the store: a bad option stops it at once, even when every frame is done already
+    (the engine is only built for the first frame to caption)."""
+    get_engine(config.engine).parse_options(config.engine_options)
+    get_reader(config.dataset).parse_options(config.reader_options.extra)
+
+
 def run(config: RunConfig, *, progress: ProgressCallback | None = None) -> RunReport:
     """Run captioning as configured; see :class:`CaptionRun` (``executor="ray"``:
     :class:`~poutine_label.pipeline.ray_executor.RayCaptionRun`)."""
+    check_plugin_options(config)
     if config.executor == "ray":
         from poutine_label.pipeline.ray_executor import RayCaptionRun
 

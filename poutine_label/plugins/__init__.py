@@ -8,6 +8,14 @@ Discovery is lazy and happens once per process: listing plugins imports nothing,
 imports only that module. Two entry points with the same name in one group are an error that names
 both distributions; nothing is silently renamed or shadowed. ``POUTINE_LABEL_PLUGINS`` (a comma
 list of distribution names) limits which third-party distributions are considered.
+
+A plugin declares its own options as a Pydantic model in the class variable ``Options``
+(``poutine_label/plugins/options.py``); the core converts the user's ``--engine-opt`` and
+``--reader-opt`` strings through it and refuses an unknown or malformed option with one line
+naming the plugin and the option, and ``engines list --options`` / ``datasets list --options``
+list them. An engine that declares nothing takes no options. A reader that declares nothing gets
+its ``ReaderOptions.extra`` strings unchecked (the readers written before declared options parse
+them themselves).
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ from poutine_label.chat import ChatMessage
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
+from poutine_label.plugins.options import NoOptions, PluginOptions, parse_plugin_options
+from poutine_label.plugins.options import OptionError as OptionError
 from poutine_label.plugins.streaming import AsyncEngine as AsyncEngine
 from poutine_label.plugins.streaming import AsyncStream as AsyncStream
 from poutine_label.plugins.streaming import ChunkedStream, EngineStream
@@ -40,7 +50,8 @@ FramePurpose = Literal["annotation", "training"]
 
 @dataclass
 class ReaderOptions:
-    """Options every reader understands; ``extra`` carries reader-specific ones (``--reader-opt k=v``).
+    """Options every reader understands; ``extra`` carries reader-specific ones (``--reader-opt k=v``),
+    as given (strings from the CLI): the reader converts them through its ``Options`` model.
 
     ``purpose`` says which frames are wanted. ``annotation`` (``run``): the labeller's frames every
     ``stride_s``, each with its whole image window (WOD-E2E: 8 cameras at t = -1.0, -0.5, 0 s).
@@ -79,9 +90,15 @@ class Reader(ABC):
     ``iter_frames`` yields :class:`~poutine_label.frames.Frame` objects, in a deterministic order,
     and a :class:`~poutine_label.frames.ReaderIssue` for each piece of bad input (naming the file,
     record and reason) instead of raising; the caller skips it, or stops under ``--strict``.
+
+    ``Options`` declares the reader's own options (``--reader-opt``): a
+    :class:`~poutine_label.plugins.options.PluginOptions` model, converted from
+    ``options.extra`` on construction and kept, typed, as ``self.extra``. ``None`` (not declared):
+    ``self.extra`` is None and the reader reads ``options.extra``, unchecked strings, itself.
     """
 
     dataset_id: ClassVar[str]
+    Options: ClassVar[type[PluginOptions] | None] = None
     description: ClassVar[str] = ""
     # Facts about the dataset that the paper's recipe needs (the defaults suit a frames-jsonl-like
     # dataset whose frames are given one by one):
@@ -98,8 +115,17 @@ class Reader(ABC):
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
         self.options = options or ReaderOptions()
+        self.extra: PluginOptions | None = self.parse_options(self.options.extra)
         # The limit is process-wide, like Pillow's own: the decoders of this reader's images see it.
         set_pixel_limit(self.options.max_image_pixels)
+
+    @classmethod
+    def parse_options(cls, raw: dict[str, Any] | None) -> PluginOptions | None:
+        """``raw`` (``--reader-opt`` strings or values) as this reader's ``Options``; a bad one is a
+        :class:`~poutine_label.errors.ConfigError` naming the reader. None when not declared."""
+        if cls.Options is None:
+            return None
+        return parse_plugin_options("reader", registered_name(READERS_GROUP, cls), cls.Options, raw)
 
     @abstractmethod
     def splits(self) -> list[str]:
@@ -173,6 +199,9 @@ class GenerationResult:
 
 @dataclass
 class EngineConfig:
+    """The model and the engine's options as the user gave them (``--engine-opt`` strings or Python
+    values; the run record keeps them so); the engine converts them through its ``Options``."""
+
     model: str
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -192,12 +221,24 @@ class Engine(ABC):
       requests per call;
     * :class:`~poutine_label.plugins.streaming.AsyncEngine`'s ``async agenerate(request)``: every
       request in flight runs concurrently and returns when it is done (vLLM, HTTP endpoints).
+
+    ``Options`` declares the engine's options (``--engine-opt``): a
+    :class:`~poutine_label.plugins.options.PluginOptions` model, converted from
+    ``config.options`` on construction and kept, typed, as ``self.options``. The default takes none.
     """
 
     description: ClassVar[str] = ""
+    Options: ClassVar[type[PluginOptions]] = NoOptions
 
     def __init__(self, config: EngineConfig) -> None:
         self.config = config
+        self.options: PluginOptions = self.parse_options(config.options)
+
+    @classmethod
+    def parse_options(cls, raw: dict[str, Any] | None) -> PluginOptions:
+        """``raw`` (``--engine-opt`` strings or values) as this engine's ``Options``; a bad one is a
+        :class:`~poutine_label.errors.ConfigError` naming the engine (needs no engine built)."""
+        return parse_plugin_options("engine", registered_name(ENGINES_GROUP, cls), cls.Options, raw)
 
     @abstractmethod
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
@@ -300,6 +341,19 @@ def _get(group: str, name: str, base: type, kind: str) -> type:
             f"{kind} plugin {name!r} ({available[name].value}) is not a {base.__name__} subclass"
         )
     return obj
+
+
+def registered_name(group: str, cls: type) -> str:
+    """The entry-point name ``cls`` is registered under in ``group`` (for messages), else its class name."""
+    try:
+        found = plugins(group)
+    except PluginError:
+        return cls.__name__
+    for info in found.values():
+        module, _, attr = (part.strip() for part in info.value.partition(":"))
+        if attr == cls.__qualname__ and (cls.__module__ == module or cls.__module__.startswith(module + ".")):
+            return info.name
+    return cls.__name__
 
 
 def get_reader(name: str) -> type[Reader]:

@@ -24,9 +24,12 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
+
+from pydantic import Field
 
 from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
+from poutine_label.plugins.options import PluginOptions
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
 
 VALID_ANSWER = {
@@ -72,26 +75,31 @@ def _spin(seconds: float) -> None:
         pass
 
 
-class SimulatedBatchEngine(AsyncEngine, Engine):
-    """N slots behind a sequential preprocessing lane; see the module docstring.
+class SimulatedBatchOptions(PluginOptions):
+    """The simulated engine's options (strings as ``--engine-opt`` gives them are converted)."""
 
-    Options (``EngineConfig.options``, strings as ``--engine-opt`` gives them): ``slots`` (64),
-    ``latency_median_s`` (1.5) and ``latency_sigma`` (0.5) of the log-normal slot time,
-    ``preprocess_s`` (0.0015) per request, ``seed`` (0).
-    """
+    slots: int = Field(64, ge=1, description="sequences decoded together")
+    latency_median_s: float = Field(1.5, gt=0, description="median of the log-normal slot time")
+    latency_sigma: float = Field(0.5, ge=0, description="sigma of the log-normal slot time")
+    preprocess_s: float = Field(0.0015, ge=0, description="preprocessing per request, one at a time")
+    seed: int = Field(0, description="seed of the slot times")
+
+
+class SimulatedBatchEngine(AsyncEngine, Engine):
+    """N slots behind a sequential preprocessing lane; see the module docstring and
+    :class:`SimulatedBatchOptions`."""
 
     description = "simulated continuous-batching engine (benchmarks, tests)"
+    Options: ClassVar[type[PluginOptions]] = SimulatedBatchOptions
+    options: SimulatedBatchOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)
-        opts = config.options
-        self.slots = int(opts.get("slots", 64))
-        self.latency_median_s = float(opts.get("latency_median_s", 1.5))
-        self.latency_sigma = float(opts.get("latency_sigma", 0.5))
-        self.preprocess_s = float(opts.get("preprocess_s", 0.0015))
-        self.seed = int(opts.get("seed", 0))
-        if self.slots < 1 or self.latency_median_s <= 0 or self.latency_sigma < 0 or self.preprocess_s < 0:
-            raise ValueError(f"bad simulated engine options: {dict(opts)}")
+        self.slots = self.options.slots
+        self.latency_median_s = self.options.latency_median_s
+        self.latency_sigma = self.options.latency_sigma
+        self.preprocess_s = self.options.preprocess_s
+        self.seed = self.options.seed
         self.intervals: list[SlotInterval] = []
         self.arrivals: list[float] = []
         self._lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-preprocess")

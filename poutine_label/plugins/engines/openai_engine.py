@@ -1,7 +1,7 @@
 """The ``openai`` engine: OpenAI-compatible chat endpoints, such as ``vllm serve`` replicas.
 
 This is how one job spreads over many nodes: start ``vllm serve`` on each (or one data-parallel
-deployment) and give every base URL to ``--endpoint``. The engine streams (an
+deployment) and give every base URL to ``--endpoint`` (the ``endpoints`` option). The engine streams (an
 :class:`~poutine_label.plugins.AsyncEngine`): each request, submitted the moment the run has
 prepared it, encodes its images off the event loop and then waits, first come first served, for a
 slot; each endpoint has ``concurrency`` slots (its connections). A request starts as soon as any
@@ -28,10 +28,11 @@ Structured output is requested with the OpenAI ``response_format`` JSON-schema f
 The API key is read from the environment variable named by ``api_key_env`` (default
 ``OPENAI_API_KEY``; unset means no key) and is never logged or stored.
 
-Options: ``endpoint`` (base URLs ending in ``/v1``, comma separated), ``concurrency`` slots per
-endpoint (8), ``timeout_s`` (600), ``max_retries`` (4), ``backoff_s`` (1.0: a slot's rest after a
-failed try, doubled per consecutive failure, capped at 30 s), ``api_key_env``, ``served_model``
-(default: ``--model``), ``structured`` (true), ``image_format`` (``jpeg`` or ``png``).
+Options (:class:`OpenAIOptions`, converted by the core): ``endpoints`` (base URLs ending in
+``/v1``; ``run --endpoint URL`` adds one), ``concurrency`` slots per endpoint (8), ``timeout_s``
+(600), ``max_retries`` (4), ``backoff_s`` (1.0: a slot's rest after a failed try, doubled per
+consecutive failure, capped at 30 s), ``api_key_env``, ``served_model`` (default: ``--model``),
+``structured`` (true), ``image_format`` (``jpeg`` or ``png``).
 
 ``timeout_s`` is the deadline for one request (one try), from connect to the last byte of the
 answer: httpx's own timeouts restart with every read, so a server that trickles its answer a byte
@@ -50,14 +51,16 @@ import random
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from importlib import metadata
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 from urllib.parse import urlsplit, urlunsplit
 
 import httpx
+from pydantic import BeforeValidator, Field, field_validator
 
-from poutine_label.errors import ConfigError, EngineError
+from poutine_label.errors import EngineError
 from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
+from poutine_label.plugins.engines.common import package_version
+from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 RETRY_STATUS = {408, 409, 425, 429, 500, 502, 503, 504}
 MAX_BACKOFF_S = 30.0
@@ -67,70 +70,46 @@ class _Transient(Exception):
     """A failure worth retrying on any endpoint."""
 
 
-@dataclass(frozen=True)
-class OpenAIOptions:
-    endpoints: tuple[str, ...]
-    concurrency: int = 8
-    timeout_s: float = 600.0
-    max_retries: int = 4
-    backoff_s: float = 1.0
-    api_key_env: str = "OPENAI_API_KEY"
-    served_model: str | None = None
-    structured: bool = True
-    image_format: str = "jpeg"
+class OpenAIOptions(PluginOptions):
+    """The openai engine's options (``--engine-opt``; ``run --endpoint URL`` fills ``endpoints``)."""
 
+    endpoints: tuple[str, ...] = Field(
+        (),
+        validate_default=True,
+        description="base URLs of the servers, ending in /v1 (run --endpoint URL, repeatable; "
+        "as an option: URL,URL or a JSON list)",
+    )
+    concurrency: int = Field(8, ge=1, description="slots (connections) per endpoint")
+    timeout_s: float = Field(
+        600.0, gt=0, description="deadline of one try, from connect to the last byte of the answer"
+    )
+    max_retries: int = Field(4, ge=0, description="tries again after a transport failure, on any endpoint")
+    backoff_s: float = Field(
+        1.0, ge=0, description="a slot's rest after a failed try, doubled per consecutive failure (max 30 s)"
+    )
+    api_key_env: str = Field(
+        "OPENAI_API_KEY", description="environment variable holding the API key (unset: no key)"
+    )
+    served_model: str | None = Field(None, description="the model name the server knows (default: --model)")
+    structured: bool = Field(True, description="ask for the JSON schema as response_format")
+    image_format: Annotated[Literal["jpeg", "png"], BeforeValidator(lower)] = Field(
+        "jpeg", description="how images travel (base64 data URIs)"
+    )
+
+    @field_validator("endpoints", mode="after")
     @classmethod
-    def parse(cls, options: dict[str, Any]) -> OpenAIOptions:
-        known = {
-            "endpoint",
-            "concurrency",
-            "timeout_s",
-            "max_retries",
-            "backoff_s",
-            "api_key_env",
-            "served_model",
-            "structured",
-            "image_format",
-        }
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ConfigError(
-                f"unknown openai engine option(s): {', '.join(unknown)}",
-                hint=f"known: {', '.join(sorted(known))}",
-            )
-        raw = options.get("endpoint")
-        items = raw if isinstance(raw, list | tuple) else str(raw or "").split(",")
-        endpoints = tuple(e.strip().rstrip("/") for e in items if str(e).strip())
+    def _http_urls(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        endpoints = tuple(e.strip().rstrip("/") for e in value if e.strip())
         if not endpoints:
-            raise ConfigError(
+            raise OptionError(
                 "the openai engine needs at least one endpoint", hint="--endpoint http://HOST:8000/v1"
             )
         for e in endpoints:
             if urlsplit(e).scheme not in ("http", "https"):
-                raise ConfigError(
+                raise OptionError(
                     f"endpoint {redact(e)!r} is not an http(s) URL", hint="--endpoint http://HOST:8000/v1"
                 )
-        try:
-            parsed = cls(
-                endpoints=endpoints,
-                concurrency=int(options.get("concurrency", 8)),
-                timeout_s=float(options.get("timeout_s", 600.0)),
-                max_retries=int(options.get("max_retries", 4)),
-                backoff_s=float(options.get("backoff_s", 1.0)),
-                api_key_env=str(options.get("api_key_env", "OPENAI_API_KEY")),
-                served_model=options.get("served_model") or None,
-                structured=str(options.get("structured", "true")).lower() in ("1", "true", "yes", "on"),
-                image_format=str(options.get("image_format", "jpeg")).lower(),
-            )
-        except ValueError as exc:
-            raise ConfigError(f"openai engine option: {exc}") from None
-        if parsed.concurrency < 1 or parsed.max_retries < 0 or parsed.timeout_s <= 0:
-            raise ConfigError(
-                "openai engine: concurrency >= 1, max_retries >= 0 and timeout_s > 0 are required"
-            )
-        if parsed.image_format not in ("jpeg", "png"):
-            raise ConfigError(f"image_format must be jpeg or png, got {parsed.image_format!r}")
-        return parsed
+        return endpoints
 
 
 def redact(url: str) -> str:
@@ -285,10 +264,11 @@ class OpenAIEngine(AsyncEngine, Engine):
     per request (``generate(chunk)`` comes from :class:`~poutine_label.plugins.AsyncEngine`)."""
 
     description: ClassVar[str] = "OpenAI-compatible endpoints (vllm serve replicas): concurrency, retries"
+    Options: ClassVar[type[PluginOptions]] = OpenAIOptions
+    options: OpenAIOptions
 
     def __init__(self, config: EngineConfig) -> None:
-        super().__init__(config)
-        self.options = OpenAIOptions.parse(dict(config.options))
+        super().__init__(config)  # converts config.options into self.options (OpenAIOptions)
         self.served_model = self.options.served_model or config.model
         key = os.environ.get(self.options.api_key_env) if self.options.api_key_env else None
         self._headers = {"Authorization": f"Bearer {key}"} if key else {}
@@ -430,5 +410,5 @@ class OpenAIEngine(AsyncEngine, Engine):
             "model": self.served_model,
             "endpoints": [redact(e) for e in self.options.endpoints],
             "concurrency_per_endpoint": self.options.concurrency,
-            "versions": {"httpx": metadata.version("httpx")},
+            "versions": {"httpx": package_version("httpx")},
         }

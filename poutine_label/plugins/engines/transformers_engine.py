@@ -6,7 +6,8 @@ with the processor's own chat template, and decodes in batches. With ``structure
 default) every answer is constrained to its request's JSON schema by xgrammar, compact JSON
 (``any_whitespace=False``): without that a weak model can fill its budget with whitespace.
 
-Options (``config.options``; strings from the CLI are coerced):
+Options (``config.options``, declared by :class:`TransformersOptions` and converted by the core;
+``poutine-label engines list --options`` lists them):
 
 ``device``              ``auto`` (cuda when available, else cpu), ``cpu``, ``cuda``, ``cuda:1``...
 ``dtype``               ``auto`` (bfloat16 on cuda, float32 on cpu), ``float32``, ``bfloat16``, ``float16``
@@ -31,15 +32,15 @@ import copy
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
-from importlib import metadata
-from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import BeforeValidator, Field, model_validator
 
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
-from poutine_label.hashing import bytes_hash, canonical_json
+from poutine_label.hashing import canonical_json
 from poutine_label.plugins import Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.options import as_bool, as_int, as_text
+from poutine_label.plugins.engines.common import model_revision, package_version
+from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "transformers"
 _DTYPES = {
@@ -53,55 +54,51 @@ _DTYPES = {
 }
 
 
-@dataclass(frozen=True)
-class TransformersOptions:
-    device: str = "auto"
-    dtype: str = "auto"
-    batch_size: int = 4
-    attn_implementation: str | None = None
-    min_pixels: int | None = None
-    max_pixels: int | None = None
-    structured: bool = True
-    revision: str | None = None
-    device_map: str | None = None
+def _dtype(value: Any) -> Any:
+    """``BF16`` is ``bfloat16``: the usual short names of the dtypes are accepted."""
+    value = lower(value)
+    return _DTYPES.get(value, value) if isinstance(value, str) else value
+
+
+class TransformersOptions(PluginOptions):
+    """The transformers engine's options (``--engine-opt``)."""
+
+    device: Annotated[str, BeforeValidator(lower)] = Field(
+        "auto", description="auto (cuda when available, else cpu), cpu, cuda, cuda:1..."
+    )
+    dtype: Annotated[Literal["auto", "float32", "bfloat16", "float16"], BeforeValidator(_dtype)] = Field(
+        "auto", description="auto: bfloat16 on cuda, float32 on cpu (bf16, fp16, half, fp32 are accepted)"
+    )
+    batch_size: int = Field(4, ge=1, description="requests per generate call (the run's chunk)")
+    attn_implementation: str | None = Field(
+        None, description="passed to from_pretrained: sdpa, eager, flash_attention_2"
+    )
+    min_pixels: int | None = Field(
+        None, ge=1, description="image processor lower bound on pixels per image (size.shortest_edge)"
+    )
+    max_pixels: int | None = Field(
+        None, ge=1, description="image processor upper bound on pixels per image (size.longest_edge)"
+    )
+    structured: bool = Field(
+        True, description="constrain each answer to its request's JSON schema (xgrammar)"
+    )
+    revision: str | None = Field(None, description="hub revision (branch, tag or commit)")
+    device_map: str | None = Field(
+        None, description="e.g. auto: shard a large checkpoint over every visible GPU (accelerate)"
+    )
 
     @classmethod
     def parse(cls, options: dict[str, Any]) -> TransformersOptions:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ConfigError(
-                f"unknown transformers engine option(s): {', '.join(unknown)}",
-                hint=f"known: {', '.join(sorted(known))}",
-            )
-        get = options.get
-        dtype = str(get("dtype", "auto")).strip().lower()
-        if dtype != "auto" and dtype not in _DTYPES:
-            raise ConfigError(
-                f"engine option dtype={dtype!r} is not supported", hint="auto, float32, bfloat16 or float16"
-            )
-        min_pixels = None if get("min_pixels") in (None, "") else as_int("min_pixels", get("min_pixels"))
-        max_pixels = None if get("max_pixels") in (None, "") else as_int("max_pixels", get("max_pixels"))
-        if min_pixels is not None and max_pixels is not None and min_pixels > max_pixels:
-            raise ConfigError(f"engine options min_pixels={min_pixels} > max_pixels={max_pixels}")
-        return cls(
-            device=str(get("device", "auto")).strip().lower() or "auto",
-            dtype=_DTYPES.get(dtype, dtype),
-            batch_size=as_int("batch_size", get("batch_size", 4)),
-            attn_implementation=as_text(get("attn_implementation")),
-            min_pixels=min_pixels,
-            max_pixels=max_pixels,
-            structured=as_bool("structured", get("structured", True)),
-            revision=as_text(get("revision")),
-            device_map=as_text(get("device_map")),
-        )
+        """Coerce CLI strings (a bad option is a :class:`ConfigError` naming it)."""
+        parsed = TransformersEngine.parse_options(dict(options))
+        assert isinstance(parsed, TransformersOptions)
+        return parsed
 
-
-def _version(package: str) -> str | None:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return None
+    @model_validator(mode="after")
+    def _pixel_bounds(self) -> TransformersOptions:
+        if self.min_pixels is not None and self.max_pixels is not None and self.min_pixels > self.max_pixels:
+            raise OptionError(f"min_pixels={self.min_pixels} > max_pixels={self.max_pixels}")
+        return self
 
 
 def _adapt_part(part: Any) -> Any:
@@ -128,10 +125,11 @@ class TransformersEngine(Engine):
     """Hugging Face transformers in this process, with xgrammar JSON-schema constrained decoding."""
 
     description: ClassVar[str] = "in-process transformers: small models on CPU or one GPU, xgrammar JSON"
+    Options: ClassVar[type[PluginOptions]] = TransformersOptions
+    options: TransformersOptions
 
     def __init__(self, config: EngineConfig) -> None:
-        super().__init__(config)
-        self.options = TransformersOptions.parse(dict(config.options))
+        super().__init__(config)  # converts config.options into self.options (TransformersOptions)
         try:
             import torch
         except ImportError:
@@ -398,39 +396,18 @@ class TransformersEngine(Engine):
         return results
 
     # ------------------------------------------------------------------------------------ provenance
-    def _revision(self) -> str:
-        """The resolved hub commit when known, else a content hash of ``config.json``."""
-        if self._commit:
-            return str(self._commit)
-        local = Path(self.config.model)
-        config_path: Path | None = local / "config.json" if local.is_dir() else None
-        if config_path is None:
-            try:
-                from transformers.utils.hub import cached_file, extract_commit_hash
-
-                found = cached_file(self.config.model, "config.json", revision=self.options.revision)
-                commit = extract_commit_hash(found, None) if found else None
-                if commit:
-                    return commit
-                config_path = Path(found) if found else None
-            except Exception:
-                config_path = None
-        if config_path is not None and config_path.is_file():
-            return bytes_hash(config_path.read_bytes())
-        return self.options.revision or "unknown"
-
     def info(self) -> dict[str, Any]:
         return {
             "model": self.config.model,
-            "revision": self._revision(),
+            "revision": model_revision(self.config.model, self.options.revision, self._commit),
             "dtype": str(self.dtype).removeprefix("torch."),
             "device": str(self.device),
             "structured": self.options.structured,
             "batch_size": self.options.batch_size,
             "versions": {
-                "torch": _version("torch"),
-                "transformers": _version("transformers"),
-                "xgrammar": _version("xgrammar"),
+                "torch": package_version("torch"),
+                "transformers": package_version("transformers"),
+                "xgrammar": package_version("xgrammar"),
             },
         }
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -63,6 +63,7 @@ from poutine_label.frames import (
 from poutine_label.geometry import camera_from_json
 from poutine_label.images import FileImage, open_image
 from poutine_label.plugins import Reader
+from poutine_label.plugins.options import NoOptions, PluginOptions
 
 FRAMES_FILE = "frames.jsonl"
 META_FILE = "dataset.json"
@@ -118,6 +119,8 @@ class FramesJsonlReader(Reader):
     dataset_id = "frames_jsonl"
     supports_scenario_filter = True
     description = "Your own data: frames.jsonl plus image files (documented layout)"
+    # Everything a dataset says about itself is in dataset.json and the records: no --reader-opt.
+    Options: ClassVar[type[PluginOptions] | None] = NoOptions
 
     def __init__(self, root: Path, options: Any = None) -> None:
         super().__init__(root, options)
