@@ -116,3 +116,32 @@ def test_the_contract_kit_catches_a_reader_that_breaks_the_partition_rule(guide_
 
     with pytest.raises(ContractError, match=r"another scenario|issues of the scenario groups"):
         check_reader(Careless(_dataset(tmp_path / "data")))
+
+
+def test_the_guides_options_are_converted_and_refused_by_the_core(guide_plugins, tmp_path, runner):
+    root = _dataset(tmp_path / "data")
+    (root / "frames.json").rename(root / "other.json")
+    store = tmp_path / "store"
+
+    def run(engine: str, *opts: str):
+        args = ["run", "--dataset", "my-fleet", "--root", str(root), "--store", str(store), "--workers", "0"]
+        args += [
+            "--engine",
+            engine,
+            "--model",
+            "m",
+            "--format",
+            "json",
+            "--reader-opt",
+            "frames_file=other.json",
+        ]
+        return runner.invoke(app, [*args, *opts])
+
+    result = run("my-server", "--engine-opt", "in_flight=2")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["captions"] == 3
+    # Refused before the run starts, although every frame is captioned already.
+    bad = run("my-server", "--engine-opt", "in_flight=0")
+    assert bad.exit_code == 1 and "engine my-server: option in_flight='0' must be >= 1" in bad.output
+    streaming = run("my-streaming", "--engine-opt", "in_flight=2")
+    assert streaming.exit_code == 1 and "engine my-streaming: unknown option 'in_flight'" in streaming.output

@@ -42,9 +42,10 @@ import math
 from collections.abc import Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal, cast
 
 import numpy as np
+from pydantic import BeforeValidator, Field
 
 from poutine_label.errors import ConfigError
 from poutine_label.frames import (
@@ -59,6 +60,7 @@ from poutine_label.frames import (
 )
 from poutine_label.images import FileImage, Resize
 from poutine_label.plugins import Reader, ReaderOptions
+from poutine_label.plugins.options import PluginOptions, lower
 from poutine_label_covla.camera import FRONT, calibration_from_record
 from poutine_label_covla.clip import ClipFrameImage, ClipFrames
 from poutine_label_covla.intent import TURN_THRESHOLD_RAD, derive_intent
@@ -84,7 +86,23 @@ DATASET = "covla"
 SPLIT = "train"
 PROMPT_VARIANT = "covla"
 WINDOW_OFFSETS: tuple[int, ...] = tuple(round(t * FPS) for t in IMAGE_WINDOW_S)  # -20, -10, 0
-OPTIONS = ("layout", "mini_source", "turn_threshold_rad")
+
+
+class CovlaOptions(PluginOptions):
+    """``--reader-opt`` of the ``covla`` reader."""
+
+    layout: Annotated[Literal["full", "mini"] | None, BeforeValidator(lower)] = Field(
+        None, description="the release's layout (default: detected, videos/ means Full)"
+    )
+    mini_source: Annotated[Literal["png", "tar", "video"] | None, BeforeValidator(lower)] = Field(
+        None, description="Mini's frame source (default: PNGs, else the image archive, else the video sample)"
+    )
+    turn_threshold_rad: float = Field(
+        TURN_THRESHOLD_RAD,
+        gt=0.0,
+        le=3.1416,
+        description="heading change at the end of the 5 s future above which the derived intent is a turn",
+    )
 
 
 @dataclass
@@ -119,28 +137,15 @@ class CovlaReader(Reader):
     # a clip is decoded (training: before its frames are yielded, so lost frames are ReaderIssues).
     native_stride_s: ClassVar[float | None] = 1.0 / FPS
     sft_fraction: ClassVar[float] = 0.1  # the paper: 10 % of CoVLA frames
+    Options = CovlaOptions
     description: ClassVar[str] = "CoVLA full release or Mini as downloaded (videos or PNGs, states, captions)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         super().__init__(root, options)
-        extra = dict(self.options.extra)
-        unknown = sorted(set(extra) - set(OPTIONS))
-        if unknown:
-            raise ConfigError(
-                f"covla: unknown reader option(s) {unknown}", hint=f"known: {', '.join(OPTIONS)}"
-            )
-        self.layout_option = extra.get("layout") or None
-        self.mini_source = extra.get("mini_source") or None
-        if self.layout_option not in (None, "full", "mini"):
-            raise ConfigError(f"covla: layout must be full or mini, got {self.layout_option!r}")
-        if self.mini_source not in (None, "png", "tar", "video"):
-            raise ConfigError(f"covla: mini_source must be png, tar or video, got {self.mini_source!r}")
-        try:
-            self.turn_threshold_rad = float(extra.get("turn_threshold_rad", TURN_THRESHOLD_RAD))
-        except ValueError:
-            raise ConfigError(
-                f"covla: turn_threshold_rad must be a number, got {extra['turn_threshold_rad']!r}"
-            ) from None
+        settings = cast(CovlaOptions, self.settings)
+        self.layout_option = settings.layout
+        self.mini_source = settings.mini_source
+        self.turn_threshold_rad = settings.turn_threshold_rad
         if self.options.stride_s <= 0:
             raise ConfigError(f"covla: stride_s must be positive, got {self.options.stride_s}")
         self.stride_frames = max(1, round(self.options.stride_s * FPS))

@@ -153,10 +153,14 @@ def test_stride_and_options(full):
     for frame in frames:
         want = full.clip(frame.key.scenario_id).expected(frame.key.frame_index)
         assert np.abs(frame.future_xy - want.future).max() < CM and frame.speed_mps == want.speed_mps
-    with pytest.raises(ConfigError, match="unknown reader option"):
+    with pytest.raises(ConfigError, match=r"reader covla: unknown option 'layuot'") as info:
         open_reader("covla", full.root, ReaderOptions(extra={"layuot": "full"}))
-    with pytest.raises(ConfigError, match="layout must be"):
+    assert "did you mean 'layout'" in (info.value.hint or "")
+    with pytest.raises(ConfigError, match=r"reader covla: option layout='huge' is not supported"):
         open_reader("covla", full.root, ReaderOptions(extra={"layout": "huge"}))
+    with pytest.raises(ConfigError, match=r"reader covla: option turn_threshold_rad='left' is not a number"):
+        open_reader("covla", full.root, ReaderOptions(extra={"turn_threshold_rad": "left"}))
+    assert open_reader("covla", full.root, ReaderOptions(extra={"layout": "FULL"})).layout_option == "full"
     forced = open_reader("covla", full.root, ReaderOptions(extra={"layout": "mini"}))
     assert all(isinstance(i, ReaderIssue) for i in forced.iter_frames())
 

@@ -43,9 +43,10 @@ from collections import OrderedDict, defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from PIL import Image
+from pydantic import Field
 
 from poutine_label.errors import ConfigError
 from poutine_label.frames import (
@@ -60,6 +61,7 @@ from poutine_label.frames import (
 )
 from poutine_label.images import Resize, decode_image_bytes
 from poutine_label.plugins import Reader, ReaderOptions
+from poutine_label.plugins.options import PluginOptions
 from poutine_label_wod_e2e.index import (
     SPLITS,
     DatasetIndex,
@@ -85,8 +87,15 @@ TRAINING_CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT")
 TRAINING_WINDOW: tuple[tuple[float, int], ...] = ((0.0, 0),)
 PREFERENCE_POINTS = 20
 CLUSTER_FILE = "val_sequence_name_to_scenario_cluster.json"
-_OPTIONS = {"rated_frames": "also yield frames with valid rater scores off the stride grid (1/0, default 1)"}
-_NO = ("0", "false", "no", "off")
+
+
+class WodE2EOptions(PluginOptions):
+    """``--reader-opt`` of the ``wod-e2e`` reader."""
+
+    rated_frames: bool = Field(
+        True,
+        description="also yield the frames with valid rater scores off the stride grid (val: the RFS frames)",
+    )
 
 
 def frames_per_stride(stride_s: float) -> int:
@@ -194,19 +203,14 @@ class WodE2EReader(Reader):
         "training",
     )  # the paper captions WOD-E2E (train); val's rated frames are GRPO prompts
     sft_fraction = 0.2  # the paper: 20 % of WOD-E2E frames
+    Options = WodE2EOptions
     description = "Waymo Open Dataset vision-based E2E driving: TFRecord shards as downloaded (no TensorFlow)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         super().__init__(root, options)
         self.dataset = DATASET
-        unknown = sorted(set(self.options.extra) - set(_OPTIONS))
-        if unknown:
-            raise ConfigError(
-                f"wod-e2e has no reader option {', '.join(unknown)}",
-                hint="options: " + "; ".join(f"{k}: {v}" for k, v in _OPTIONS.items()),
-            )
         self.step = frames_per_stride(self.options.stride_s)
-        self.rated_frames = self.options.extra.get("rated_frames", "1").strip().lower() not in _NO
+        self.rated_frames = cast(WodE2EOptions, self.settings).rated_frames
         self.training = self.options.purpose == "training"
         # annotation: 8 cameras at t = -1.0, -0.5, 0 s; training: the 3 front cameras at t = 0
         self.window = TRAINING_WINDOW if self.training else WINDOW
