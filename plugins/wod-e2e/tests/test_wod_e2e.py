@@ -98,7 +98,9 @@ def test_stride_and_split_options(wod, cache):
         open_reader("wod-e2e", wod.root, ReaderOptions(extra={"nope": "1"}))
     with pytest.raises(ConfigError, match=r"reader wod-e2e: option rated_frames='maybe' is not a boolean"):
         open_reader("wod-e2e", wod.root, ReaderOptions(extra={"rated_frames": "maybe"}))
-    assert open_reader("wod-e2e", wod.root, ReaderOptions(extra={"rated_frames": "off"})).rated_frames is False
+    assert (
+        open_reader("wod-e2e", wod.root, ReaderOptions(extra={"rated_frames": "off"})).rated_frames is False
+    )
 
 
 def test_views_decode_to_the_right_camera_and_time_lazily_and_to_size(wod, cache):
