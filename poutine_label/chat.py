@@ -33,3 +33,10 @@ ContentPart = TextPart | ImagePart
 class ChatMessage(TypedDict):
     role: Literal["system", "user", "assistant"]
     content: list[ContentPart]
+
+
+class TextMessage(TypedDict):
+    """A :class:`ChatMessage` whose images were replaced by text placeholders (for display)."""
+
+    role: Literal["system", "user", "assistant"]
+    content: list[TextPart]

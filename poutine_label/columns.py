@@ -67,14 +67,17 @@ Count = Annotated[int, Field(strict=True, ge=0, le=INT32_MAX), Arrow(pa.int32())
 
 
 def _finite(low: float, high: float) -> Any:
-    return Annotated[float, Field(strict=True, allow_inf_nan=False, ge=low, le=high), Arrow(pa.float64())]
+    """The constraints of a finite float in [low, high]. Each alias below spells out its ``Annotated[...]``
+    (rather than this function returning it) so that type checkers read the alias as a type."""
+    return Field(strict=True, allow_inf_nan=False, ge=low, le=high)
 
 
-Metres = _finite(-MAX_COORDINATE_M, MAX_COORDINATE_M)
-Speed = _finite(-MAX_SPEED_MPS, MAX_SPEED_MPS)
-Accel = _finite(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
-Seconds = _finite(-MAX_WINDOW_S, MAX_WINDOW_S)
-Score = _finite(0.0, 10.0)
+_FLOAT64 = Arrow(pa.float64())
+Metres = Annotated[float, _finite(-MAX_COORDINATE_M, MAX_COORDINATE_M), _FLOAT64]
+Speed = Annotated[float, _finite(-MAX_SPEED_MPS, MAX_SPEED_MPS), _FLOAT64]
+Accel = Annotated[float, _finite(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2), _FLOAT64]
+Seconds = Annotated[float, _finite(-MAX_WINDOW_S, MAX_WINDOW_S), _FLOAT64]
+Score = Annotated[float, _finite(0.0, 10.0), _FLOAT64]
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False), Arrow(pa.float64())]
 # An [x, y] point: Arrow's fixed-size list of two float64.
 Point = Annotated[tuple[Metres, Metres], Arrow(pa.list_(pa.float64(), 2))]

@@ -78,7 +78,8 @@ class FrameKey:
 class ImageSource(Protocol):
     """Lazily decodes one image. ``ref`` is a stable string the owning reader can resolve again."""
 
-    ref: str
+    @property
+    def ref(self) -> str: ...
 
     def load(self, resize: Resize | None = None) -> Image.Image:
         """Decode (straight to the target size where the codec allows it) and return RGB."""

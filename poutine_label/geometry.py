@@ -22,7 +22,10 @@ import numpy as np
 
 
 class CameraModel(Protocol):
-    kind: str
+    @property
+    def kind(self) -> str:
+        """The model's name in JSON ("waymo", "pinhole"); read-only, as on the frozen dataclasses."""
+        ...
 
     def project(self, points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project N x 3 ego points; returns (N x 2 pixels, N valid flags)."""

@@ -21,13 +21,12 @@ import tomllib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 import jinja2
 import numpy as np
 from PIL import Image
 
-from poutine_label.chat import ChatMessage, ImagePart
+from poutine_label.chat import ChatMessage, ContentPart, ImagePart, TextMessage, TextPart
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame, View
 from poutine_label.hashing import content_hash
@@ -159,11 +158,11 @@ class PreparedPrompt:
         # + 2 for <|vision_start|> and <|vision_end|> around each image.
         return sum(img.tokens + 2 for img in self.images)
 
-    def text_only_messages(self) -> list[dict[str, Any]]:
+    def text_only_messages(self) -> list[TextMessage]:
         """Messages with each image replaced by a placeholder (for display and token counting)."""
-        out = []
+        out: list[TextMessage] = []
         for msg in self.messages:
-            parts = [
+            parts: list[TextPart] = [
                 {"type": "text", "text": "<image>"} if p["type"] == "image" else p for p in msg["content"]
             ]
             out.append({"role": msg["role"], "content": parts})
@@ -187,7 +186,7 @@ def render_annotation_prompt(
     views = frame.view_order()
     text = template.render_user_text(frame, views)
     pieces = _IMAGE_SPLIT.split(text)
-    content: list[dict[str, Any]] = []
+    content: list[ContentPart] = []
     images: list[PreparedImage] = []
     used: set[int] = set()
     for i, piece in enumerate(pieces):
@@ -225,7 +224,7 @@ def render_annotation_prompt(
         raise ConfigError(
             f"prompt {template.name!r} must place every image exactly once ({len(views)} views)"
         )
-    messages = [
+    messages: list[ChatMessage] = [
         {"role": "system", "content": [{"type": "text", "text": template.render_system()}]},
         {"role": "user", "content": content},
     ]

@@ -118,11 +118,10 @@ def answer_token_budget() -> int:
     explanations can need more; such answers end as ``length`` failures, never as captions).
     """
     longest = Annotation(
-        critical_objects=CriticalObjects(**{name: "yes" for name in CRITICAL_OBJECT_CLASSES}),
+        critical_objects=CriticalObjects.model_validate({name: "yes" for name in CRITICAL_OBJECT_CLASSES}),
         explanation="x",
-        meta_behaviour=MetaBehaviour(
-            speed=max(SPEED_LABELS, key=len),  # type: ignore[arg-type]
-            command=max(COMMAND_LABELS, key=len),  # type: ignore[arg-type]
+        meta_behaviour=MetaBehaviour.model_validate(
+            {"speed": max(SPEED_LABELS, key=len), "command": max(COMMAND_LABELS, key=len)}
         ),
     )
     skeleton = len(longest.model_dump_json()) - 1

@@ -114,5 +114,5 @@ def test_the_contract_kit_catches_a_reader_that_breaks_the_partition_rule(guide_
         def iter_frames(self, split=None, scenarios=None):
             return super().iter_frames(split)
 
-    with pytest.raises(ContractError, match="another scenario|issues of the scenario groups"):
+    with pytest.raises(ContractError, match=r"another scenario|issues of the scenario groups"):
         check_reader(Careless(_dataset(tmp_path / "data")))

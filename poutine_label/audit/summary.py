@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from typing import Any
 
+import duckdb
+
 from poutine_label.audit.rules import RULES, RULES_HASH, SEVERITY
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore
+from poutine_label.store import CaptionStore, fetch_row
 
 CURRENT_CHECKS = "SELECT * FROM s_checks WHERE caption_id IN (SELECT caption_id FROM s_current)"
 
@@ -36,7 +38,7 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
     _materialize(con)
 
     def scalar(sql: str, params: list[Any] | None = None) -> Any:
-        return con.execute(sql, params or []).fetchone()[0]  # type: ignore[index]
+        return fetch_row(con, sql, params)[0]
 
     captions = int(scalar("SELECT count(*) FROM s_current"))
     attempts = int(scalar("SELECT count(*) FROM s_captions"))
@@ -51,20 +53,22 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
     frames = con.execute("SELECT status, count(*) FROM frames GROUP BY 1 ORDER BY 1").fetchall()
     yes_rate: dict[str, float | None]
     if captions:
-        row = con.execute(
+        row = fetch_row(
+            con,
             "SELECT "
             + ", ".join(f"avg(critical_{c}::INT)" for c in CRITICAL_OBJECT_CLASSES)
-            + " FROM s_current"
-        ).fetchone()
-        yes_rate = {c: float(v) for c, v in zip(CRITICAL_OBJECT_CLASSES, row, strict=True)}  # type: ignore[arg-type]
+            + " FROM s_current",
+        )
+        yes_rate = {c: float(v) for c, v in zip(CRITICAL_OBJECT_CLASSES, row, strict=True)}
     else:
         yes_rate = {c: None for c in CRITICAL_OBJECT_CLASSES}
     speed = dict(con.execute("SELECT speed, count(*) FROM s_current GROUP BY 1").fetchall())
     command = dict(con.execute("SELECT command, count(*) FROM s_current GROUP BY 1").fetchall())
-    tokens = con.execute(
+    tokens = fetch_row(
+        con,
         "SELECT coalesce(sum(prompt_tokens), 0), coalesce(sum(completion_tokens), 0), "
-        "coalesce(sum(image_tokens), 0), coalesce(avg(attempts), 0) FROM s_captions"
-    ).fetchone()
+        "coalesce(sum(image_tokens), 0), coalesce(avg(attempts), 0) FROM s_captions",
+    )
     return {
         "store": str(store.root),
         "captions": captions,
@@ -81,32 +85,29 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
         "speed": {label: int(speed.get(label, 0)) for label in SPEED_LABELS},
         "command": {label: int(command.get(label, 0)) for label in COMMAND_LABELS},
         "tokens": {
-            "prompt": int(tokens[0]),  # type: ignore[index]
-            "completion": int(tokens[1]),  # type: ignore[index]
-            "image": int(tokens[2]),  # type: ignore[index]
-            "mean_attempts": float(tokens[3]),  # type: ignore[index]
+            "prompt": int(tokens[0]),
+            "completion": int(tokens[1]),
+            "image": int(tokens[2]),
+            "mean_attempts": float(tokens[3]),
         },
         "audit": audit_summary(store, con, captions),
     }
 
 
-def audit_summary(store: CaptionStore, con: Any, captions: int) -> dict[str, Any]:
+def audit_summary(store: CaptionStore, con: duckdb.DuckDBPyConnection, captions: int) -> dict[str, Any]:
     """Flag rates per rule and the share of current captions with at least one flag."""
-    audited = int(
-        con.execute(f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS})").fetchone()[0]  # type: ignore[index]
-    )
+    audited = int(fetch_row(con, f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS})")[0])
     flagged = int(
-        con.execute(
-            f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS}) WHERE status = 'flag'"
-        ).fetchone()[0]  # type: ignore[index]
+        fetch_row(con, f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS}) WHERE status = 'flag'")[0]
     )
     stale = int(
-        con.execute(
+        fetch_row(
+            con,
             "SELECT count(*) FROM s_captions WHERE caption_id NOT IN "  # as flags.unaudited_sql
             "(SELECT caption_id FROM s_checks WHERE rules_hash = ? GROUP BY caption_id "
             "HAVING count(DISTINCT rule) >= ?)",
             [RULES_HASH, len(RULES)],
-        ).fetchone()[0]  # type: ignore[index]
+        )[0]
     )
     counts = {
         (rule, status): int(n)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from typer.core import TyperGroup
@@ -15,11 +15,16 @@ from poutine_label.cli.prompt import prompt_command
 from poutine_label.cli.run import run_command
 from poutine_label.cli.score import score_command
 
+if TYPE_CHECKING:
+    # typer vendors click and does not re-export the base Context that TyperGroup.invoke takes
+    # (typer.Context is a subclass of it); typer is pinned to 0.29.x.
+    from typer._click import Context as ClickContext
+
 
 class PoutineGroup(TyperGroup):
     """Turns library errors into one-line messages with a next step and a documented exit code."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
+    def invoke(self, ctx: ClickContext) -> Any:
         try:
             return super().invoke(ctx)
         except (typer.Exit, typer.Abort, typer.TyperException):

@@ -53,8 +53,9 @@ def prompt_command(
     policy = image_policy_options(current_front_pixels, other_max_size)
     prepared = render_annotation_prompt(frame, policy, decode_images=False)
     counts = prompt_tokens(prepared, load_tokenizer(model) if model else None)
-    system = prepared.messages[0]["content"][0]["text"]
-    user = "".join(p["text"] for p in prepared.text_only_messages()[1]["content"])
+    system_turn, user_turn = prepared.text_only_messages()
+    system = system_turn["content"][0]["text"]
+    user = "".join(p["text"] for p in user_turn["content"])
     if fmt is OutputFormat.json:
         emit_json(
             {

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
-from poutine_label.store import CaptionStore
+from poutine_label.store import CaptionStore, fetch_row
 
 CURRENT_VIEW = "current_captions"
 _COLUMNS = [
@@ -57,7 +57,7 @@ class CaptionIndex:
         flagged = "caption_id IN (SELECT caption_id FROM flags)" if "flags" in views else "false"
         where = f"WHERE NOT ({flagged})" if drop_flagged else ""
         cols = ", ".join(f'"{c}"' for c in _COLUMNS)
-        total = con.execute(f"SELECT count(*) FROM {view}").fetchone()[0]  # type: ignore[index]
+        total = fetch_row(con, f"SELECT count(*) FROM {view}")[0]
         rows = con.execute(
             f"SELECT {cols} FROM {view} {where} QUALIFY row_number() OVER "
             f"(PARTITION BY frame_key ORDER BY {flagged}, created_at DESC, caption_id DESC) = 1"

@@ -184,7 +184,9 @@ def rater_feedback_score_batch(
     within = np.any(np.all(distance <= 1.0, axis=3), axis=1)  # [B, I]
 
     pairwise = labels[..., None, None] * decay_factor ** np.maximum(distance - 1.0, 0.0)
-    per_candidate = np.mean(np.amax(pairwise, axis=1), axis=-1)  # best rater per horizon, then mean
+    # best rater per horizon, then mean (annotated: np.mean of an untyped array is Any, and np.where's
+    # one-argument overload would then win)
+    per_candidate: np.ndarray = np.mean(np.amax(pairwise, axis=1), axis=-1)
     per_candidate = np.where(
         within, per_candidate, np.maximum(minimum_score_outside_trust_region, per_candidate)
     )

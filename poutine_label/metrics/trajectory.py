@@ -24,6 +24,14 @@ _SEPARATOR = re.compile(r"\s*,?\s*")
 _PREFIX = re.compile(r"\s*(?:future\s+trajectory\s*:)?\s*", re.IGNORECASE)
 _TRAILER = re.compile(r"\s*\.?\s*")
 
+
+def _match_end(pattern: re.Pattern[str], text: str, pos: int) -> int:
+    """Where ``pattern``, which also matches the empty string, stops matching from ``pos``."""
+    match = pattern.match(text, pos)
+    assert match is not None, pattern.pattern  # every such pattern matches at any position
+    return match.end()
+
+
 # 'not-a-knot' (scipy's default) reproduces any cubic exactly, so constant-velocity and
 # constant-acceleration motion come back unchanged; 'natural' would force zero acceleration at
 # t = 0 and t = 5 s and bend an accelerating or braking trajectory.
@@ -39,14 +47,14 @@ def parse_trajectory_text(text: str, n: int = 5) -> np.ndarray | None:
     """
     if not isinstance(text, str):
         return None
-    pos = _PREFIX.match(text).end()
+    pos = _match_end(_PREFIX, text, 0)
     values: list[tuple[str, str]] = []
     while (pair := _PAIR.match(text, pos)) is not None:
         values.append(
             (pair.group(1), pair.group(2)) if pair.group(1) is not None else (pair.group(3), pair.group(4))
         )
         pos = pair.end()
-        after = _SEPARATOR.match(text, pos).end()
+        after = _match_end(_SEPARATOR, text, pos)
         if _PAIR.match(text, after) is None:
             break
         pos = after

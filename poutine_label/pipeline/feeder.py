@@ -33,6 +33,7 @@ import time
 import traceback
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, ClassVar
 
 from poutine_label.columns import InvalidValue, validate_job_columns
@@ -167,7 +168,7 @@ def frame_events(spec: FeedSpec, worker: int = 0, workers: int = 1) -> Iterator[
     options = spec.reader_options
     if options.image_policy is None:  # readers that decode video resize on decode to the run's sizes
         options = replace(options, image_policy=spec.image_policy)
-    reader = open_reader(spec.dataset, spec.root, options)
+    reader = open_reader(spec.dataset, Path(spec.root), options)
     for item in annotation_frames(reader, spec.split, worker, workers):
         if isinstance(item, ReaderIssue):
             yield IssueEvent(item)

@@ -52,17 +52,18 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import replace
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from PIL import Image
 
 from poutine_label import errors
 from poutine_label.answers import Answer
+from poutine_label.chat import ChatMessage
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
 from poutine_label.pipeline.answering import AnswerStream
@@ -90,9 +91,11 @@ def require_ray() -> Any:
 
 
 # ----------------------------------------------------------------------------- events as rows
-def _map_parts(messages: list[dict[str, Any]], change: Any) -> list[dict[str, Any]]:
+def _map_parts(
+    messages: Sequence[Mapping[str, object]], change: Callable[[dict[str, Any]], dict[str, Any]]
+) -> list[Mapping[str, object]]:
     """Copies of the messages with ``change(part)`` applied to every content part."""
-    out = []
+    out: list[Mapping[str, object]] = []
     for message in messages:
         content = message.get("content")
         if not isinstance(content, list):
@@ -121,13 +124,18 @@ def _unpack_part(part: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in part.items() if k != "png"} | {"image": image}
 
 
-def _pack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Copies of the messages with each PIL image as PNG bytes (``png``): lossless."""
-    return _map_parts(messages, _pack_part)
+def _pack_messages(messages: list[ChatMessage]) -> list[ChatMessage]:
+    """Copies of the messages with each PIL image as PNG bytes (``png``): lossless.
+
+    The packed image parts carry a ``png`` key that :class:`~poutine_label.chat.ImagePart` does not
+    declare (and ``image`` is None); they only live inside a pickled payload, until
+    :func:`_unpack_messages` restores the image.
+    """
+    return cast("list[ChatMessage]", _map_parts(messages, _pack_part))
 
 
-def _unpack_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return _map_parts(messages, _unpack_part)
+def _unpack_messages(messages: list[ChatMessage]) -> list[ChatMessage]:
+    return cast("list[ChatMessage]", _map_parts(messages, _unpack_part))
 
 
 def encode_event(event: Event) -> dict[str, Any]:

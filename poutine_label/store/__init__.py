@@ -96,6 +96,14 @@ def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], b
     return to_reader(batch_size)
 
 
+def fetch_row(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any] | None = None) -> tuple[Any, ...]:
+    """The first row of a query that always returns one (an aggregate: ``SELECT count(*) ...``)."""
+    row = con.execute(sql, params or []).fetchone()
+    if row is None:
+        raise StoreError(f"the query returned no row: {sql}")
+    return row
+
+
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
@@ -305,4 +313,4 @@ class CaptionStore:
             yield from batch.to_pylist()
 
     def count(self, view: str) -> int:
-        return int(self.connect().execute(f"SELECT count(*) FROM {view}").fetchone()[0])  # type: ignore[index]
+        return int(fetch_row(self.connect(), f"SELECT count(*) FROM {view}")[0])

@@ -65,10 +65,7 @@ def _same_type(have: pa.DataType, want: pa.DataType) -> bool:
     if pa.types.is_struct(want):
         if not pa.types.is_struct(have) or have.num_fields != want.num_fields:
             return False
-        return all(
-            h.name == w.name and _same_type(h.type, w.type)
-            for h, w in zip(have, want, strict=True)  # type: ignore[call-overload]
-        )
+        return all(h.name == w.name and _same_type(h.type, w.type) for h, w in zip(have, want, strict=True))
     return have.equals(want)
 
 

@@ -15,8 +15,10 @@ Nothing here downloads anything.
 
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -56,8 +58,9 @@ def scripted_engine(tmp_path: Path):
         {"poutine_label.engines": {"scripted": "scripted_engine_mod:ScriptedEngine"}},
         {"scripted_engine_mod": FAKE_ENGINE_SOURCE},
     )
-    import scripted_engine_mod
-
+    # written under ``site`` just now (nothing declares its attributes): imported by name, as the
+    # entry point will
+    scripted_engine_mod: Any = importlib.import_module("scripted_engine_mod")
     scripted_engine_mod.CALLS.clear()
     scripted_engine_mod.SITE = site
     yield scripted_engine_mod

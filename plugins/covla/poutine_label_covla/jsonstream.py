@@ -38,6 +38,13 @@ class BadObject:
     frame_hint: int | None  # the frame id the broken text names, when it can be read
 
 
+def _skip_ws(text: str, pos: int) -> int:
+    """The first offset at or after ``pos`` that is not JSON white space."""
+    match = _WS.match(text, pos)
+    assert match is not None  # ``[...]*`` matches (the empty string) at any position
+    return match.end()
+
+
 def _resync(text: str, start: int) -> int:
     """Where to resume after a broken object that starts at ``start``."""
     newline = text.find("\n", start)
@@ -62,17 +69,17 @@ def iter_objects(text: str) -> Iterator[tuple[int, Any] | BadObject]:
         counted = pos
         return line
 
-    pos = _WS.match(text, 0).end()  # type: ignore[union-attr]
+    pos = _skip_ws(text, 0)
     while pos < end:
         try:
             obj, stop = _DECODER.raw_decode(text, pos)
         except json.JSONDecodeError as exc:
             resume = _resync(text, pos)
             yield BadObject(line_at(pos), f"malformed JSON ({exc.msg})", _frame_hint(text[pos:resume]))
-            pos = _WS.match(text, resume).end()  # type: ignore[union-attr]
+            pos = _skip_ws(text, resume)
             continue
         yield line_at(pos), obj
-        pos = _WS.match(text, stop).end()  # type: ignore[union-attr]
+        pos = _skip_ws(text, stop)
 
 
 def unwrap(obj: Any) -> tuple[int | None, Any]:

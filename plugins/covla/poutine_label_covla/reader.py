@@ -231,18 +231,17 @@ class CovlaReader(Reader):
             if self.options.purpose == "training":
                 clip.read()  # export writes these images anyway: name the lost frames before yielding
         for p in prepared:
+            key = FrameKey(DATASET, SPLIT, scene.scenario_id, p.t)
             try:
                 views = tuple(
                     self._view(scene, loaded, clip, p.t + o, t_s, is_current=o == 0)
                     for o, t_s in zip(WINDOW_OFFSETS, IMAGE_WINDOW_S, strict=True)
                 )
             except _MissingImage as exc:
-                key = str(FrameKey(DATASET, SPLIT, scene.scenario_id, p.t))
                 yield ReaderIssue(
-                    exc.file, f"frame {exc.frame}", f"{exc.reason}: frame {p.t} is skipped", key=key
+                    exc.file, f"frame {exc.frame}", f"{exc.reason}: frame {p.t} is skipped", key=str(key)
                 )
                 continue
-            key = FrameKey(DATASET, SPLIT, scene.scenario_id, p.t)
             try:
                 frame = Frame(
                     key=key,
@@ -335,8 +334,8 @@ class CovlaReader(Reader):
         states = loaded.states
         states_file = str(states.path)
         trajectories = {}
-        for f, rec in states.records.items():
-            traj = usable_trajectory(rec)
+        for f, record in states.records.items():
+            traj = usable_trajectory(record)
             if traj is not None:
                 trajectories[f] = traj
         first = math.ceil(PAST_FRAMES / self.stride_frames) * self.stride_frames

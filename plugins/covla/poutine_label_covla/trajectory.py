@@ -138,7 +138,8 @@ def reconstruct(trajectories: Mapping[int, np.ndarray], t: int, n_frames: int) -
         found = None
         for b in _near(a + HOP, a + 1, min(a + len(traj_a) - MIN_OVERLAP, n_frames - 1)):
             if b in trajectories and (yaw := hop_yaw(traj_a, trajectories[b], b - a)) is not None:
-                found = b, compose(pose_a, *traj_a[b - a], yaw)
+                x, y = traj_a[b - a]
+                found = b, compose(pose_a, x, y, yaw)
                 break
         if found is None:
             raise ChainError(f"no frame after {a} chains to it (missing or short trajectories)")
@@ -151,11 +152,12 @@ def reconstruct(trajectories: Mapping[int, np.ndarray], t: int, n_frames: int) -
         found = None
         target = max(b - HOP, first)
         for a in _near(target, max(0, b - (TRAJECTORY_POINTS - MIN_OVERLAP)), b - 1):
-            traj_a = trajectories.get(a)
-            if traj_a is None or b - a >= len(traj_a):
+            if a not in trajectories or b - a >= len(trajectories[a]):
                 continue
+            traj_a = trajectories[a]
             if (yaw := hop_yaw(traj_a, trajectories[b], b - a)) is not None:
-                found = a, compose(pose_b, *invert(*traj_a[b - a], yaw))
+                x, y = traj_a[b - a]
+                found = a, compose(pose_b, *invert(x, y, yaw))
                 break
         if found is None:
             raise ChainError(f"no frame before {b} chains to it (missing or short trajectories)")

@@ -207,8 +207,8 @@ class VideoFrameImage:
                 rate, base = stream.average_rate, stream.time_base
                 start = stream.start_time or 0
                 if not (rate and base):  # no usable timestamps: count frames from the start
-                    for at, frame in enumerate(container.decode(stream)):
-                        if at == self.index:
+                    for count, frame in enumerate(container.decode(stream)):
+                        if count == self.index:
                             return _convert(frame, resize)
                     raise OSError(f"{self.path}: the video has no frame {self.index}")
                 container.seek(start + int(self.index / (rate * base)), stream=stream, backward=True)

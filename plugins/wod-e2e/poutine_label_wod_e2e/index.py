@@ -21,6 +21,7 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -196,7 +197,7 @@ def _write(path: Path, shard: Shard, entries: list[IndexEntry], problems: list[I
         (e.offset, e.length, e.name, e.seq_id, e.frame_index, e.has_future, e.has_preference, None)
         for e in entries
     ] + [(p.offset, None, p.name, None, None, None, None, p.reason) for p in problems]
-    columns = list(zip(*rows, strict=True)) if rows else [[] for _ in _SCHEMA]
+    columns: list[tuple[Any, ...]] = list(zip(*rows, strict=True)) if rows else [() for _ in _SCHEMA]
     table = pa.Table.from_arrays(
         [pa.array(list(c), type=f.type) for c, f in zip(columns, _SCHEMA, strict=True)], schema=_SCHEMA
     )

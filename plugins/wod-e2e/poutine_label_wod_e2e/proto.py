@@ -19,7 +19,8 @@ accept both encodings whatever the declaration says.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
@@ -136,6 +137,79 @@ Context: Any = _CLASSES["Context"]
 CameraImage: Any = _CLASSES["CameraImage"]
 CameraCalibration: Any = _CLASSES["CameraCalibration"]
 Transform: Any = _CLASSES["Transform"]
+
+
+# The read side of the messages above, for type checkers: the classes are built at run time from the
+# descriptor, so nothing declares their attributes. Only the fields the reader reads are listed.
+class _Message(Protocol):
+    def HasField(self, field_name: str, /) -> bool: ...
+
+
+class TransformMessage(_Message, Protocol):
+    @property
+    def transform(self) -> Sequence[float]: ...
+
+
+class CameraCalibrationMessage(_Message, Protocol):
+    @property
+    def name(self) -> int: ...
+    @property
+    def intrinsic(self) -> Sequence[float]: ...
+    @property
+    def extrinsic(self) -> TransformMessage: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+
+
+class CameraImageMessage(_Message, Protocol):
+    @property
+    def name(self) -> int: ...
+    @property
+    def image(self) -> bytes: ...
+
+
+class ContextMessage(_Message, Protocol):
+    @property
+    def name(self) -> str: ...
+    @property
+    def camera_calibrations(self) -> Sequence[CameraCalibrationMessage]: ...
+
+
+class FrameMessage(_Message, Protocol):
+    @property
+    def context(self) -> ContextMessage: ...
+    @property
+    def images(self) -> Sequence[CameraImageMessage]: ...
+
+
+class EgoTrajectoryStatesMessage(_Message, Protocol):
+    @property
+    def pos_x(self) -> Sequence[float]: ...
+    @property
+    def pos_y(self) -> Sequence[float]: ...
+    @property
+    def vel_x(self) -> Sequence[float]: ...
+    @property
+    def vel_y(self) -> Sequence[float]: ...
+    @property
+    def accel_x(self) -> Sequence[float]: ...
+    @property
+    def preference_score(self) -> float: ...
+
+
+class E2EDFrameMessage(_Message, Protocol):
+    @property
+    def frame(self) -> FrameMessage: ...
+    @property
+    def future_states(self) -> EgoTrajectoryStatesMessage: ...
+    @property
+    def past_states(self) -> EgoTrajectoryStatesMessage: ...
+    @property
+    def intent(self) -> int: ...
+    @property
+    def preference_trajectories(self) -> Sequence[EgoTrajectoryStatesMessage]: ...
 
 
 def camera_name(value: int) -> str:

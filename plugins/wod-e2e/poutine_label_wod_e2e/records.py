@@ -123,8 +123,8 @@ def _fast_head(head: bytes, length: int) -> tuple[str, int]:
     raise _Fallback  # no image tag seen in the head: let the full parse decide
 
 
-def _check_frame(msg: object) -> str:
-    frame = msg.frame  # type: ignore[attr-defined]
+def _check_frame(msg: proto.E2EDFrameMessage) -> str:
+    frame = msg.frame
     if not frame.context.name:
         raise ValueError("not an E2EDFrame: no frame.context.name")
     if not len(frame.images):
@@ -132,21 +132,21 @@ def _check_frame(msg: object) -> str:
     return frame.context.name
 
 
-def _parse(data: bytes) -> object:
+def _parse(data: bytes) -> proto.E2EDFrameMessage:
     try:
         return proto.E2EDFrame.FromString(data)
     except DecodeError as exc:
         raise ValueError(f"not an E2EDFrame: protobuf decoding failed ({exc})") from None
 
 
-def _has_preference(msg: object) -> bool:
-    prefs = msg.preference_trajectories  # type: ignore[attr-defined]
+def _has_preference(msg: proto.E2EDFrameMessage) -> bool:
+    prefs = msg.preference_trajectories
     return any(p.HasField("preference_score") and p.preference_score >= 0 and len(p.pos_x) for p in prefs)
 
 
-def _summary(name: str, tail: object) -> RecordSummary:
+def _summary(name: str, tail: proto.E2EDFrameMessage) -> RecordSummary:
     seq_id, index = split_context_name(name)
-    return RecordSummary(name, seq_id, index, bool(len(tail.future_states.pos_x)), _has_preference(tail))  # type: ignore[attr-defined]
+    return RecordSummary(name, seq_id, index, bool(len(tail.future_states.pos_x)), _has_preference(tail))
 
 
 def summarize(fd: int, header: RecordHeader) -> RecordSummary:
@@ -192,11 +192,11 @@ class States:
     score: float | None
 
     @classmethod
-    def of(cls, msg: object) -> States:
+    def of(cls, msg: proto.EgoTrajectoryStatesMessage) -> States:
         def arr(name: str) -> np.ndarray:
             return np.asarray(list(getattr(msg, name)), dtype=np.float32)
 
-        score = float(msg.preference_score) if msg.HasField("preference_score") else None  # type: ignore[attr-defined]
+        score = float(msg.preference_score) if msg.HasField("preference_score") else None
         return cls(arr("pos_x"), arr("pos_y"), arr("vel_x"), arr("vel_y"), arr("accel_x"), score)
 
     def xy(self, limit: int | None = None) -> np.ndarray:
@@ -305,7 +305,7 @@ def parse_record(data: bytes) -> ParsedRecord:
     name = _check_frame(msg)
     images: dict[str, bytes] = {}
     duplicates = []
-    for image in msg.frame.images:  # type: ignore[attr-defined]
+    for image in msg.frame.images:
         camera = proto.camera_name(image.name)
         if camera in images:
             duplicates.append(camera)
@@ -314,17 +314,17 @@ def parse_record(data: bytes) -> ParsedRecord:
         proto.camera_name(c.name): RawCalibration(
             tuple(c.extrinsic.transform), tuple(c.intrinsic), c.width, c.height
         )
-        for c in msg.frame.context.camera_calibrations  # type: ignore[attr-defined]
+        for c in msg.frame.context.camera_calibrations
     }
     return ParsedRecord(
         name=name,
         images=images,
         duplicate_cameras=tuple(duplicates),
         calibrations=calibrations,
-        past=States.of(msg.past_states),  # type: ignore[attr-defined]
-        future=States.of(msg.future_states),  # type: ignore[attr-defined]
-        intent=int(msg.intent),  # type: ignore[attr-defined]
-        preference=tuple(States.of(p) for p in msg.preference_trajectories),  # type: ignore[attr-defined]
+        past=States.of(msg.past_states),
+        future=States.of(msg.future_states),
+        intent=int(msg.intent),
+        preference=tuple(States.of(p) for p in msg.preference_trajectories),
     )
 
 

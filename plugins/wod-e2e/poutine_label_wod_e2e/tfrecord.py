@@ -162,8 +162,7 @@ def next_valid_header(fd: int, start: int, file_size: int) -> RecordHeader | Non
         zero_high = (
             (arr[4 : 4 + n] == 0) & (arr[5 : 5 + n] == 0) & (arr[6 : 6 + n] == 0) & (arr[7 : 7 + n] == 0)
         )
-        for i in np.flatnonzero(zero_high):
-            i = int(i)
+        for i in np.flatnonzero(zero_high).tolist():
             length, length_crc = _HEADER.unpack_from(chunk, i)
             if length >= _MAX_RECORD or masked_crc32c(chunk[i : i + 8]) != length_crc:
                 continue
