@@ -161,7 +161,7 @@ class Reader(ABC):
         if self.annotation_splits is None:
             return [None]
         present = self.splits()
-        chosen = [s for s in self.annotation_splits if s in present]
+        chosen: list[str | None] = [s for s in self.annotation_splits if s in present]
         return chosen or [None]
 
     def count_frames(self, split: str | None = None) -> int | None:

@@ -210,7 +210,8 @@ _LISTINGS = {
 
 
 def _bounds(field: FieldInfo) -> tuple[tuple[str, Any] | None, tuple[str, Any] | None]:
-    low = high = None
+    low: tuple[str, Any] | None = None
+    high: tuple[str, Any] | None = None
     for item in field.metadata:
         if isinstance(item, annotated_types.Ge):
             low = (">=", item.ge)

@@ -50,6 +50,7 @@ import os
 import random
 import time
 from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, Literal
 from urllib.parse import urlsplit, urlunsplit
@@ -130,7 +131,9 @@ def image_data_uri(image: Any, fmt: str = "jpeg") -> str:
     return f"data:image/{fmt};base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def to_openai_messages(messages: list[dict[str, Any]], image_format: str = "jpeg") -> list[dict[str, Any]]:
+def to_openai_messages(
+    messages: Sequence[Mapping[str, Any]], image_format: str = "jpeg"
+) -> list[dict[str, Any]]:
     """Our messages with each image part as a base64 ``image_url`` part; text-only turns as strings."""
     out = []
     for msg in messages:

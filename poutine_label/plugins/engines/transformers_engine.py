@@ -31,7 +31,7 @@ from __future__ import annotations
 import copy
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BeforeValidator, Field, model_validator
@@ -111,7 +111,7 @@ def _adapt_part(part: Any) -> Any:
     return part
 
 
-def _adapt_messages(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _adapt_messages(messages: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for msg in messages:
         msg = dict(msg)
@@ -277,8 +277,10 @@ class TransformersEngine(Engine):
         groups: dict[tuple[Any, ...], list[int]] = {}
         for index, request in enumerate(requests):
             s = request.sampling
-            key = (0.0, 1.0, None) if s.temperature <= 0 else (float(s.temperature), float(s.top_p), s.seed)
-            key = (*key, request.json_schema is None)
+            sampled = (
+                (0.0, 1.0, None) if s.temperature <= 0 else (float(s.temperature), float(s.top_p), s.seed)
+            )
+            key = (*sampled, request.json_schema is None)
             groups.setdefault(key, []).append(index)
         size = self.options.batch_size
         for indices in groups.values():

@@ -582,11 +582,12 @@ class VllmEngine(AsyncEngine, Engine):
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (VllmOptions)
-        self.model = (config.model or "").strip() or self.options.model
-        if not self.model:
+        model = (config.model or "").strip() or self.options.model
+        if not model:
             raise ConfigError(
                 "the vllm engine needs a model", hint=f"pass --model, or a preset ({', '.join(PRESETS)})"
             )
+        self.model: str = model
         # vLLM logs to stdout unless told otherwise; stdout carries our data (--format json), so
         # its logs (and those of the engine processes it spawns) go to stderr with the progress.
         os.environ.setdefault("VLLM_LOGGING_STREAM", "ext://sys.stderr")

@@ -35,6 +35,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from poutine_label.columns import (
@@ -219,12 +220,14 @@ class FramesJsonlReader(Reader):
             name: CameraCalibration(name, cal.width, cal.height, camera_from_json(cal.model_dump()))
             for name, cal in rec.calibrations.items()
         }
-        preference = tuple(RatedTrajectory(p.score, list(p.trajectory)) for p in rec.preference)
+        preference = tuple(
+            RatedTrajectory(p.score, np.asarray(p.trajectory, dtype=np.float64)) for p in rec.preference
+        )
         return Frame(
             key=key,
             views=views,
-            past_xy=list(rec.past),
-            future_xy=None if rec.future is None else list(rec.future),
+            past_xy=np.asarray(rec.past, dtype=np.float64),
+            future_xy=None if rec.future is None else np.asarray(rec.future, dtype=np.float64),
             intent=rec.intent,
             speed_mps=rec.speed_mps,
             accel_mps2=rec.accel_mps2,
