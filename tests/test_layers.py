@@ -88,3 +88,51 @@ def test_no_import_cycle_in_the_package():
         if module not in state:
             cycle = visit(module)
             assert cycle is None, " -> ".join(cycle)
+
+
+# The core's public modules that a reader plugin may import (docs/plugins.md); everything else
+# (the pipeline, the store, the CLI, the exports) is the core's own business.
+PLUGIN_CONTRACT = (
+    "poutine_label.plugins",
+    "poutine_label.frames",
+    "poutine_label.images",
+    "poutine_label.geometry",
+    "poutine_label.errors",
+    "poutine_label.synthetic.scene",
+    "poutine_label.synthetic.motion",
+)
+PLUGIN_PACKAGES = sorted((ROOT.parent / "plugins").glob("*/poutine_label_*"))
+
+
+def _core_imports_anywhere(path: Path) -> set[str]:
+    """Every ``poutine_label...`` module a file imports, at any depth (late imports included)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        found |= {n for n in names if n == "poutine_label" or n.startswith("poutine_label.")}
+    return found
+
+
+def test_the_first_party_plugins_use_only_the_public_contract():
+    assert [p.parent.name for p in PLUGIN_PACKAGES] == ["covla", "wod-e2e"]
+    for package in PLUGIN_PACKAGES:
+        for path in package.rglob("*.py"):
+            for name in _core_imports_anywhere(path):
+                assert name.startswith(PLUGIN_CONTRACT), f"{path.relative_to(ROOT.parent)} imports {name}"
+
+
+def test_the_core_imports_no_plugin_package():
+    plugin_names = tuple(p.name for p in PLUGIN_PACKAGES)
+    for path in ROOT.rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ImportFrom | ast.Import):
+                names = (
+                    [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
+                )
+                assert not any(n.split(".")[0] in plugin_names for n in names), f"{path} imports {names}"
