@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,22 +29,16 @@ from typing import Any
 
 from bench.bench_streaming import SMALL_IMAGES, write_frames
 from poutine_label.pipeline import RunConfig, run
-from poutine_label.plugins import plugins
+from poutine_label.testing.distributions import install_distribution
 
 
 def register_simulated_engine(site: Path) -> None:
     """``simulated`` = SimulatedBatchEngine, through an entry point every process on ``site`` sees."""
-    dist = site / "poutine_label_bench_engines-0.0.1.dist-info"
-    dist.mkdir(parents=True, exist_ok=True)
-    (dist / "METADATA").write_text(
-        "Metadata-Version: 2.1\nName: poutine-label-bench-engines\nVersion: 0.0.1\n", encoding="utf-8"
+    install_distribution(
+        site,
+        "poutine-label-bench-engines",
+        {"poutine_label.engines": {"simulated": "poutine_label.synthetic.batch_engine:SimulatedBatchEngine"}},
     )
-    (dist / "entry_points.txt").write_text(
-        "[poutine_label.engines]\nsimulated = poutine_label.synthetic.batch_engine:SimulatedBatchEngine\n",
-        encoding="utf-8",
-    )
-    sys.path.insert(0, str(site))
-    plugins("poutine_label.engines", refresh=True)
 
 
 def emit(figure: str, method: str, value: float, unit: str, **extra: Any) -> None:

@@ -478,13 +478,6 @@ def shares(wall: float, timers: Timers) -> dict[str, Any]:
     }
 
 
-def run_config(in_flight: int, **fields: Any) -> Any:
-    """A ``RunConfig`` whose in-flight bound is ``in_flight``."""
-    from poutine_label.pipeline import RunConfig
-
-    return RunConfig(max_in_flight=in_flight, **fields)
-
-
 def stream_all(engine: Any, requests: list[Any], bound: int) -> list[Any]:
     """The requests through ``engine.stream(bound)``, at most ``bound`` in flight (the baseline)."""
     stream = engine.stream(bound)
@@ -543,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from poutine_label.answers import RetryPolicy
-    from poutine_label.pipeline import run
+    from poutine_label.pipeline import RunConfig, run
     from poutine_label.plugins import EngineConfig, SamplingParams, get_engine
     from poutine_label.schemas import answer_token_budget
 
@@ -610,8 +603,7 @@ def main(argv: list[str] | None = None) -> int:
             engine_cls(EngineConfig(str(folder), options)).default_in_flight() if vllm else 8
         )
 
-        config = run_config(
-            in_flight,
+        config = RunConfig(
             dataset="frames-jsonl",
             root=work / "data",
             store=work / "store",
@@ -620,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
             engine_options=options,
             sampling=sampling,
             retry=RetryPolicy(max_attempts=1),
+            max_in_flight=in_flight,
             workers=args.workers,
         )
         t0 = time.perf_counter()

@@ -60,6 +60,12 @@ def debug_enabled() -> bool:
     return os.environ.get("POUTINE_LABEL_DEBUG", "") not in ("", "0", "false", "no")
 
 
+def _first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message ("" when it has none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
+
+
 def report_exception(exc: BaseException) -> int:
     """Print the one-line message (and the traceback in debug mode) to stderr; return the exit code."""
     if debug_enabled():
@@ -68,16 +74,15 @@ def report_exception(exc: BaseException) -> int:
         if isinstance(details, str):
             print(details, file=sys.stderr)
     if is_read_error(exc):  # DuckDB reads only the store's files: what it cannot read is corrupt
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = _first_line(exc) or type(exc).__name__
         exc = StoreError(f"a store file could not be read: {first}", hint=STORE_READ_HINT)
     for exc_type, code, label, default_hint in ERROR_TABLE:
         if isinstance(exc, exc_type):
             hint = getattr(exc, "hint", None) or default_hint
-            message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            message = _first_line(exc) or type(exc).__name__
             print(f"error ({label}): {message}", file=sys.stderr)
             print(f"  next step: {hint}", file=sys.stderr)
             return code
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    print(f"error (unexpected): {type(exc).__name__}: {first}", file=sys.stderr)
+    print(f"error (unexpected): {type(exc).__name__}: {_first_line(exc)}", file=sys.stderr)
     print("  next step: re-run with POUTINE_LABEL_DEBUG=1 for the traceback, and report it", file=sys.stderr)
     return EXIT_ERROR

@@ -23,11 +23,11 @@ what it made of it.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import types
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin
 
 import annotated_types
@@ -238,7 +238,7 @@ def _choices(field: FieldInfo) -> tuple[Any, ...]:
 
 
 # --------------------------------------------------------------------------------------------- listing
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class OptionDoc:
     """One option as ``list --options`` shows it."""
 
@@ -249,13 +249,7 @@ class OptionDoc:
     description: str
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "type": self.type,
-            "default": self.default,
-            "required": self.required,
-            "description": self.description,
-        }
+        return dataclasses.asdict(self)
 
 
 def describe_options(cls: type[PluginOptions]) -> list[OptionDoc]:

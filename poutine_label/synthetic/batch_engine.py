@@ -95,11 +95,6 @@ class SimulatedBatchEngine(AsyncEngine, Engine):
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)
-        self.slots = self.options.slots
-        self.latency_median_s = self.options.latency_median_s
-        self.latency_sigma = self.options.latency_sigma
-        self.preprocess_s = self.options.preprocess_s
-        self.seed = self.options.seed
         self.intervals: list[SlotInterval] = []
         self.arrivals: list[float] = []
         self._lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-preprocess")
@@ -107,21 +102,21 @@ class SimulatedBatchEngine(AsyncEngine, Engine):
 
     def latency_for(self, request_id: str) -> float:
         """The slot time of ``request_id``: log-normal with median ``latency_median_s``."""
-        rng = random.Random(f"{self.seed}:{request_id}")
-        return rng.lognormvariate(math.log(self.latency_median_s), self.latency_sigma)
+        rng = random.Random(f"{self.options.seed}:{request_id}")
+        return rng.lognormvariate(math.log(self.options.latency_median_s), self.options.latency_sigma)
 
     def default_in_flight(self) -> int:
-        return 2 * self.slots  # a queue as deep as the batch keeps every slot busy
+        return 2 * self.options.slots  # a queue as deep as the batch keeps every slot busy
 
     async def astart(self) -> None:
-        self._slot_sem = asyncio.Semaphore(self.slots)
+        self._slot_sem = asyncio.Semaphore(self.options.slots)
 
     async def agenerate(self, request: GenerationRequest) -> GenerationResult:
         assert self._slot_sem is not None, "astart runs before any request"
         arrived = time.monotonic()
         self.arrivals.append(arrived)
         # One lane: the requests' preprocessing runs one after another, before any slot is taken.
-        await asyncio.get_running_loop().run_in_executor(self._lane, _spin, self.preprocess_s)
+        await asyncio.get_running_loop().run_in_executor(self._lane, _spin, self.options.preprocess_s)
         latency = self.latency_for(request.request_id)
         async with self._slot_sem:
             start = time.monotonic()
@@ -154,4 +149,4 @@ class SimulatedBatchEngine(AsyncEngine, Engine):
 
     def occupancy(self, *, drain: bool = False) -> float:
         """:func:`occupancy` over :meth:`window`."""
-        return occupancy(self.intervals, self.slots, *self.window(drain=drain))
+        return occupancy(self.intervals, self.options.slots, *self.window(drain=drain))

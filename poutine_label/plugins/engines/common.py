@@ -1,11 +1,22 @@
-"""Provenance helpers shared by the built-in engines: installed versions, the checkpoint's revision."""
+"""Helpers shared by the built-in engines: installed versions, the checkpoint's revision, dtype names."""
 
 from __future__ import annotations
 
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 from poutine_label.hashing import bytes_hash
+from poutine_label.plugins.options import lower
+
+# The usual short names of the dtypes (``dtype=bf16``).
+DTYPE_ALIASES = {"bf16": "bfloat16", "fp16": "float16", "half": "float16", "fp32": "float32"}
+
+
+def dtype_name(value: Any) -> Any:
+    """A before-validator for a ``dtype`` option: ``BF16`` is ``bfloat16``."""
+    value = lower(value)
+    return DTYPE_ALIASES.get(value, value) if isinstance(value, str) else value
 
 
 def package_version(package: str) -> str | None:

@@ -39,25 +39,10 @@ from pydantic import BeforeValidator, Field, model_validator
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
 from poutine_label.hashing import canonical_json
 from poutine_label.plugins import Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.common import model_revision, package_version
+from poutine_label.plugins.engines.common import dtype_name, model_revision, package_version
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "transformers"
-_DTYPES = {
-    "float32": "float32",
-    "fp32": "float32",
-    "bfloat16": "bfloat16",
-    "bf16": "bfloat16",
-    "float16": "float16",
-    "fp16": "float16",
-    "half": "float16",
-}
-
-
-def _dtype(value: Any) -> Any:
-    """``BF16`` is ``bfloat16``: the usual short names of the dtypes are accepted."""
-    value = lower(value)
-    return _DTYPES.get(value, value) if isinstance(value, str) else value
 
 
 class TransformersOptions(PluginOptions):
@@ -66,7 +51,7 @@ class TransformersOptions(PluginOptions):
     device: Annotated[str, BeforeValidator(lower)] = Field(
         "auto", description="auto (cuda when available, else cpu), cpu, cuda, cuda:1..."
     )
-    dtype: Annotated[Literal["auto", "float32", "bfloat16", "float16"], BeforeValidator(_dtype)] = Field(
+    dtype: Annotated[Literal["auto", "float32", "bfloat16", "float16"], BeforeValidator(dtype_name)] = Field(
         "auto", description="auto: bfloat16 on cuda, float32 on cpu (bf16, fp16, half, fp32 are accepted)"
     )
     batch_size: int = Field(4, ge=1, description="requests per generate call (the run's chunk)")
