@@ -36,9 +36,6 @@ from poutine_label.store.tables import (
     REASON_SCHEMA,
 )
 
-# The failure reasons of the answer policy (the failures table's vocabulary is the store's).
-FAILURE_REASONS = (REASON_LENGTH, REASON_JSON, REASON_SCHEMA, REASON_MODEL, REASON_ENGINE, REASON_EMPTY)
-
 
 @dataclass(frozen=True)
 class RetryPolicy:
@@ -139,6 +136,13 @@ class Answer:
         return self.annotation is not None
 
 
+@dataclass
+class _InFlight:
+    request: GenerationRequest  # as first given
+    attempt: int = 1
+    history: list[str] = field(default_factory=list)  # failure reason of each failed attempt
+
+
 class AnswerTracker:
     """The answer policy for requests in a stream: each result is either the request's answer or
     the request to send next (the same prompt, the next attempt's sampling).
@@ -153,34 +157,23 @@ class AnswerTracker:
     ) -> None:
         self.policy = policy
         self.on_attempt = on_attempt
-        self._requests: dict[str, GenerationRequest] = {}  # as first given
-        self._attempts: dict[str, int] = {}
-        self._history: dict[str, list[str]] = {}
-
-    def __len__(self) -> int:
-        return len(self._requests)
-
-    def __contains__(self, request_id: object) -> bool:
-        return request_id in self._requests
+        self._in_flight: dict[str, _InFlight] = {}
 
     def first(self, request: GenerationRequest) -> GenerationRequest:
         """Start tracking ``request``; returns what to send for the first attempt."""
-        if request.request_id in self._requests:
+        if request.request_id in self._in_flight:
             raise ValueError(f"request {request.request_id!r} is already in flight")
-        self._requests[request.request_id] = request
-        self._attempts[request.request_id] = 1
-        self._history[request.request_id] = []
+        self._in_flight[request.request_id] = _InFlight(request)
         return replace(request, sampling=self.policy.sampling_for(request.sampling, 1))
 
     def result(self, result: GenerationResult) -> tuple[Answer | None, GenerationRequest | None]:
         """Judge one result: ``(answer, None)`` when the request is done (valid, or out of
         attempts), else ``(None, retry)`` with the request of the next attempt."""
         rid = result.request_id
-        original = self._requests.get(rid)
-        if original is None:
+        tracked = self._in_flight.get(rid)
+        if tracked is None:
             raise RuntimeError(f"a result for request {rid!r}, which is not in flight")
-        attempt = self._attempts[rid]
-        sampling = self.policy.sampling_for(original.sampling, attempt)
+        original, attempt = tracked.request, tracked.attempt
         if result.error is not None:
             verdict = Verdict(None, REASON_ENGINE, result.error)
         else:
@@ -188,11 +181,12 @@ class AnswerTracker:
         if self.on_attempt is not None:
             self.on_attempt(result, verdict)
         if not verdict.ok:
-            self._history[rid].append(verdict.reason or "?")
-        if not verdict.ok and attempt < self.policy.max_attempts:
-            self._attempts[rid] = attempt + 1
-            return None, replace(original, sampling=self.policy.sampling_for(original.sampling, attempt + 1))
-        del self._requests[rid], self._attempts[rid]
+            tracked.history.append(verdict.reason or "?")
+            if attempt < self.policy.max_attempts:
+                tracked.attempt += 1
+                next_sampling = self.policy.sampling_for(original.sampling, tracked.attempt)
+                return None, replace(original, sampling=next_sampling)
+        del self._in_flight[rid]
         answer = Answer(
             request_id=rid,
             annotation=verdict.annotation,
@@ -204,8 +198,8 @@ class AnswerTracker:
             latency_s=result.latency_s,
             reason=verdict.reason,
             detail=verdict.detail,
-            sampling=sampling,
-            history=self._history.pop(rid),
+            sampling=self.policy.sampling_for(original.sampling, attempt),
+            history=tracked.history,
         )
         return answer, None
 

@@ -73,7 +73,7 @@ from poutine_label.pipeline.rows import issue_row
 from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport, _StopSignal
 from poutine_label.store import CaptionStore
 from poutine_label.store.layout import LOCKS
-from poutine_label.store.locks import RunLocks, dead_runs, mark_crashed
+from poutine_label.store.locks import RunLocks
 
 __all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
 
@@ -179,8 +179,12 @@ def _counters(report: RunReport) -> dict[str, int]:
     return {k: getattr(report, k) for k in _COUNTERS}
 
 
-def _delta(before: dict[str, int], report: RunReport) -> dict[str, int]:
-    return {k: v - before[k] for k, v in _counters(report).items() if v != before[k]}
+def _report_change(report: RunReport, step: Callable[[], None]) -> tuple[dict[str, int], list[str]]:
+    """Run ``step``; returns what it changed in ``report``: the counters, and the rows not stored."""
+    before, listed = _counters(report), len(report.not_stored)
+    step()
+    delta = {k: v - before[k] for k, v in _counters(report).items() if v != before[k]}
+    return delta, report.not_stored[listed:]
 
 
 class EngineActor:
@@ -210,13 +214,13 @@ class EngineActor:
         self._outcomes: dict[str, dict[str, Any]] = {}
 
     def _on_answer(self, job: Job, answer: Answer) -> None:
-        before = _counters(self.run.report)
-        listed = len(self.run.report.not_stored)
-        self.run._write_answer(job, answer, self.writer)
+        delta, not_stored = _report_change(
+            self.run.report, lambda: self.run._write_answer(job, answer, self.writer)
+        )
         outcome = self._outcomes.setdefault(job.caption_id, {"delta": {}, "not_stored": []})
-        for key, value in _delta(before, self.run.report).items():
+        for key, value in delta.items():
             outcome["delta"][key] = outcome["delta"].get(key, 0) + value
-        outcome["not_stored"] += self.run.report.not_stored[listed:]
+        outcome["not_stored"] += not_stored
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
         if self.stop_path and os.path.exists(self.stop_path):
@@ -255,9 +259,7 @@ class EngineActor:
             rows.append(row)
         self.answering.drain()  # every job of the batch is answered before the batch returns
         self.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
-        before = _counters(self.run.report)
-        listed = len(self.run.report.not_stored)
-        self.run._count_rejected(self.writer)
+        delta, not_stored = _report_change(self.run.report, lambda: self.run._count_rejected(self.writer))
         for row in rows:
             outcome = self._outcomes.pop(row.pop("caption_id", ""), None)
             if outcome is not None:
@@ -267,8 +269,8 @@ class EngineActor:
         rows.append(
             {
                 "kind": "batch",
-                "delta": _delta(before, self.run.report),
-                "not_stored": self.run.report.not_stored[listed:],
+                "delta": delta,
+                "not_stored": not_stored,
                 "engine_info": self.run._engine_info,
                 "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
             }
@@ -487,11 +489,8 @@ class RayCaptionRun(CaptionRun):
             raise ConfigError(f"--engine-actors must be at least 1, got {cfg.engine_actors}")
         ray = require_ray()
         started_ray = self._connect(ray)
-        self._lock_paths = locks.paths
         self._cluster = cluster_info(ray)
-        mark_crashed(store.root, dead_runs(store.root, host=socket.gethostname()))
-        done = store.caption_ids() if "failed" in cfg.redo else store.done_ids()
-        redo = self._redo(store)
+        spec = self._locked_spec(store, locks)
         store.write_run(self._run_record(started_at))
         stop_path = store.root / LOCKS / f"stop-{self.run_id}"
         stop_path.parent.mkdir(parents=True, exist_ok=True)
@@ -501,7 +500,7 @@ class RayCaptionRun(CaptionRun):
                 threading.Thread(
                     target=_mark_stop, args=(stop, stop_path, finished), daemon=True, name="ray-stop"
                 ).start()
-                dataset = self._dataset(ray, self._spec(done, redo), stop_path)
+                dataset = self._dataset(ray, spec, stop_path)
                 for row in dataset.iter_rows():
                     self._take(json.loads(row["outcome"]))
                 self.report.status = "interrupted" if stop.requested else "completed"
@@ -528,8 +527,3 @@ class RayCaptionRun(CaptionRun):
         if self.report.status == "interrupted":
             raise RunInterrupted(self.report)
         return self.report
-
-    def _redo(self, store: CaptionStore) -> dict[str, int]:
-        from poutine_label.audit.flags import prepare_redo
-
-        return prepare_redo(store) if "flagged" in self.config.redo else {}

@@ -341,22 +341,6 @@ class CaptionRun:
             "error": self.report.error,
         }
 
-    def _spec(self, done: set[str], redo: dict[str, int] | None = None) -> FeedSpec:
-        cfg = self.config
-        return FeedSpec(
-            dataset=cfg.dataset,
-            root=str(cfg.root),
-            reader_options=cfg.reader_options,
-            split=cfg.split,
-            image_policy=cfg.image_policy,
-            sampling=cfg.sampling,
-            schema_hash=self.schema_hash,
-            model=self.model,
-            shard=cfg.shard,
-            done=frozenset(done),
-            redo=redo or {},
-        )
-
     def lock_scopes(self) -> list[LockScope]:
         """One lock scope per split the run walks (resolved as the feeder resolves them, so that
         ``--split training`` and the default that means ``training`` are the same frames)."""
@@ -391,19 +375,36 @@ class CaptionRun:
         ) as locks:
             return self._execute_locked(store, locks, started_at)
 
-    def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
-        cfg = self.config
+    def _locked_spec(self, store: CaptionStore, locks: RunLocks) -> FeedSpec:
+        """Once the locks are held (either executor): the run's feed spec, from the done set."""
         self._lock_paths = locks.paths
         # Runs of this host that died without closing their record (their lock is free).
         mark_crashed(store.root, dead_runs(store.root, host=socket.gethostname()))
+        cfg = self.config
         # Read after the lock is held: a run that finished just before sees its captions done.
         done = store.caption_ids() if "failed" in cfg.redo else store.done_ids()
-        redo = prepare_redo(store) if "flagged" in cfg.redo else {}
+        return FeedSpec(
+            dataset=cfg.dataset,
+            root=str(cfg.root),
+            reader_options=cfg.reader_options,
+            split=cfg.split,
+            image_policy=cfg.image_policy,
+            sampling=cfg.sampling,
+            schema_hash=self.schema_hash,
+            model=self.model,
+            shard=cfg.shard,
+            done=frozenset(done),
+            redo=prepare_redo(store) if "flagged" in cfg.redo else {},
+        )
+
+    def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
+        cfg = self.config
+        spec = self._locked_spec(store, locks)
         writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
         store.write_run(self._run_record(started_at))
         # --limit means "the first N frames": keep the reader's order, in this process.
         feeder = Feeder(
-            self._spec(done, redo),
+            spec,
             workers=0 if cfg.limit is not None else cfg.workers,
             queue_size=cfg.queue_size,
         )
