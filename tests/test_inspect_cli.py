@@ -13,6 +13,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from test_audit_store import config
 
 from poutine_label.audit.rules import RULES
 from poutine_label.cli.main import app
@@ -29,16 +30,7 @@ INSPECT = ["summary", "audit", "show", "sample", "flags", "sql", "report"]
 @pytest.fixture
 def store(demo_dataset, tmp_path, scripted_engine):
     store_dir = tmp_path / "store"
-    run(
-        RunConfig(
-            dataset="frames-jsonl",
-            root=demo_dataset.root,
-            store=store_dir,
-            engine="scripted",
-            model="scripted-model",
-            engine_options={"explanation": EXPLANATION, "yes": "pedestrian"},
-        )
-    )
+    run(config(demo_dataset, store_dir, engine_options={"explanation": EXPLANATION, "yes": "pedestrian"}))
     return store_dir
 
 

@@ -54,6 +54,22 @@ def env_with(site: Path) -> dict[str, str]:
     }
 
 
+def start_run(args: list[str], site: Path) -> subprocess.Popen:
+    """A run in its own process group (``os.killpg`` ends it and its helpers), output discarded."""
+    return subprocess.Popen(
+        args,
+        env=env_with(site),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def run_to_end(args: list[str], site: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """A run waited for, its output captured as text."""
+    return subprocess.run(args, env=env_with(site), capture_output=True, text=True, timeout=timeout)
+
+
 def caption_rows(store: Path) -> list[dict]:
     rows = []
     for part in sorted(store.glob("captions/*/part-*.parquet")):
@@ -94,19 +110,13 @@ def test_kill_9_at_random_points_then_resume(larger_dataset, tmp_path, scripted_
         "1",
     )
     for _trial in range(4):
-        proc = subprocess.Popen(
-            args,
-            env=env_with(scripted_site),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
+        proc = start_run(args, scripted_site)
         time.sleep(rng.uniform(1.5, 4.0))
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         for part in store.glob("*/*/part-*.parquet"):
             pq.read_metadata(part)  # every part on disk is complete
-    done = subprocess.run(args, env=env_with(scripted_site), capture_output=True, text=True, timeout=300)
+    done = run_to_end(args, scripted_site)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert report["already_done"] + report["captions"] == FRAMES
@@ -140,9 +150,7 @@ def test_ctrl_c_drains_flushes_and_exits_130(larger_dataset, tmp_path, scripted_
     assert len(caption_rows(store)) == report["captions"] > 0
     record = json.loads(next(store.glob("runs/*.json")).read_text())
     assert record["status"] == "interrupted" and record["finished_at"]
-    resumed = subprocess.run(
-        cli(store, larger_dataset), env=env_with(scripted_site), capture_output=True, text=True, timeout=300
-    )
+    resumed = run_to_end(cli(store, larger_dataset), scripted_site)
     assert resumed.returncode == 0, resumed.stderr
     assert_complete(store)
 
@@ -321,13 +329,7 @@ def test_kill_9_of_the_run_leaves_no_worker_and_no_resource_tracker(larger_datas
     args = cli(
         store, larger_dataset, "--workers", "2", "--queue-size", "1", "--engine-opt", f"wait_for={release}"
     )
-    proc = subprocess.Popen(
-        args,
-        env=env_with(scripted_site),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    proc = start_run(args, scripted_site)
     try:
 
         def helpers() -> dict[int, str]:
@@ -392,23 +394,13 @@ def test_a_second_run_of_the_same_frames_is_refused_until_the_first_is_killed(
     larger_dataset, tmp_path, scripted_site
 ):
     store, release = tmp_path / "store", tmp_path / "never-released"
-    first = subprocess.Popen(
-        cli(store, larger_dataset, "--workers", "1", "--engine-opt", f"wait_for={release}"),
-        env=env_with(scripted_site),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
+    first = start_run(
+        cli(store, larger_dataset, "--workers", "1", "--engine-opt", f"wait_for={release}"), scripted_site
     )
     try:
         (first_id,) = wait_until(lambda: run_records(store), what="the first run's record")
         # the default splits of frames-jsonl resolve to `train`: the same frames
-        second = subprocess.run(
-            cli(store, larger_dataset, "--split", "train"),
-            env=env_with(scripted_site),
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        second = run_to_end(cli(store, larger_dataset, "--split", "train"), scripted_site, timeout=120)
         assert second.returncode == 3, second.stderr
         assert f"run {first_id}" in second.stderr and "already writing the same frames" in second.stderr
         assert "--shard I/N" in second.stderr
@@ -417,9 +409,7 @@ def test_a_second_run_of_the_same_frames_is_refused_until_the_first_is_killed(
         os.killpg(first.pid, signal.SIGKILL)
         first.wait()
     assert run_records(store)[first_id]["status"] == "running"
-    resumed = subprocess.run(
-        cli(store, larger_dataset), env=env_with(scripted_site), capture_output=True, text=True, timeout=300
-    )
+    resumed = run_to_end(cli(store, larger_dataset), scripted_site)
     assert resumed.returncode == 0, resumed.stderr  # the kernel released the killed run's lock
     assert_complete(store)
     records = run_records(store)
@@ -441,13 +431,7 @@ def test_shards_of_one_count_run_side_by_side_and_other_counts_wait(larger_datas
         wait_until(lambda: run_records(store), what="shard 0/2's record")
 
         def shard(label: str) -> subprocess.CompletedProcess:
-            return subprocess.run(
-                cli(store, larger_dataset, "--shard", label),
-                env=env_with(scripted_site),
-                capture_output=True,
-                text=True,
-                timeout=300,
-            )
+            return run_to_end(cli(store, larger_dataset, "--shard", label), scripted_site)
 
         beside = shard("1/2")
         assert beside.returncode == 0, beside.stderr

@@ -13,13 +13,14 @@ import time
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from test_audit_store import config
 from test_store import caption
 
 from poutine_label.audit.flags import audit_store, check_rows, unaudited_count
 from poutine_label.audit.rules import RULES
 from poutine_label.cli.main import app
 from poutine_label.errors import StoreError
-from poutine_label.pipeline import RunConfig, run
+from poutine_label.pipeline import run
 from poutine_label.store import CaptionStore
 from poutine_label.store import maintenance as maint
 from poutine_label.store.integrity import STALE_TMP_S
@@ -32,15 +33,7 @@ from poutine_label.store.writer import REASON_STORE_WRITE
 def store_dir(demo_dataset, tmp_path, scripted_engine):
     """A real store: 6 captions with their checks, frames and a run record."""
     root = tmp_path / "store"
-    run(
-        RunConfig(
-            dataset="frames-jsonl",
-            root=demo_dataset.root,
-            store=root,
-            engine="scripted",
-            model="scripted-model",
-        )
-    )
+    run(config(demo_dataset, root))
     return root
 
 
@@ -262,16 +255,7 @@ def test_a_captions_checks_land_in_its_flush(tmp_path):
 
 def test_a_run_writes_each_captions_checks_with_it(demo_dataset, tmp_path, scripted_engine):
     root = tmp_path / "s"
-    run(
-        RunConfig(
-            dataset="frames-jsonl",
-            root=demo_dataset.root,
-            store=root,
-            engine="scripted",
-            model="scripted-model",
-            flush_rows=1,
-        )
-    )
+    run(config(demo_dataset, root, flush_rows=1))
     store = CaptionStore.open(root)
     for part in store.parts("checks"):
         ids = pq.read_table(part).column("caption_id").to_pylist()

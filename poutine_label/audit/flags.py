@@ -93,11 +93,11 @@ class AuditReport:
         return asdict(self)
 
 
-def unaudited_sql(select: str = "*") -> str:
+def unaudited_sql(select: str = "*", captions: str = "captions", checks: str = "checks") -> str:
     """Captions whose latest audit is missing, under other rules or incomplete (params: UNAUDITED_PARAMS)."""
     return (
-        f"SELECT {select} FROM captions WHERE caption_id NOT IN "
-        "(SELECT caption_id FROM checks WHERE rules_hash = ? GROUP BY caption_id "
+        f"SELECT {select} FROM {captions} WHERE caption_id NOT IN "
+        f"(SELECT caption_id FROM {checks} WHERE rules_hash = ? GROUP BY caption_id "
         "HAVING count(DISTINCT rule) >= ?)"
     )
 

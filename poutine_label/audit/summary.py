@@ -12,6 +12,7 @@ from typing import Any
 
 import duckdb
 
+from poutine_label.audit.flags import UNAUDITED_PARAMS, unaudited_sql
 from poutine_label.audit.rules import RULES, RULES_HASH, SEVERITY
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
 from poutine_label.store import CaptionStore, fetch_row
@@ -100,15 +101,7 @@ def audit_summary(store: CaptionStore, con: duckdb.DuckDBPyConnection, captions:
     flagged = int(
         fetch_row(con, f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS}) WHERE status = 'flag'")[0]
     )
-    stale = int(
-        fetch_row(
-            con,
-            "SELECT count(*) FROM s_captions WHERE caption_id NOT IN "  # as flags.unaudited_sql
-            "(SELECT caption_id FROM s_checks WHERE rules_hash = ? GROUP BY caption_id "
-            "HAVING count(DISTINCT rule) >= ?)",
-            [RULES_HASH, len(RULES)],
-        )[0]
-    )
+    stale = int(fetch_row(con, unaudited_sql("count(*)", "s_captions", "s_checks"), UNAUDITED_PARAMS)[0])
     counts = {
         (rule, status): int(n)
         for rule, status, n in con.execute(

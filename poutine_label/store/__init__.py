@@ -38,7 +38,7 @@ import pyarrow.dataset as pads
 
 from poutine_label import __version__
 from poutine_label.errors import StoreError
-from poutine_label.store.integrity import good_parts, good_run_files, remove_temporaries
+from poutine_label.store.integrity import good_parts, good_run_files, read_run_records, remove_temporaries
 from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
@@ -234,8 +234,6 @@ class CaptionStore:
 
     def run_records(self) -> list[dict[str, Any]]:
         """Every ``runs/*.json`` record; a StoreError naming the first broken one."""
-        from poutine_label.store.integrity import read_run_records
-
         return read_run_records(self.root)
 
     def _read(self, table: str, columns: list[str]) -> pa.Table | None:
@@ -278,9 +276,12 @@ class CaptionStore:
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with the store's views."""
         con = duckdb.connect(":memory:")
+        parts: dict[str, list[Path]] = {}  # failures feeds two views: its parts are listed once
         for view, sql in _VIEW_SQL.items():
             table = _SOURCE_TABLE[view]
-            files = self.good_parts(table)
+            if table not in parts:
+                parts[table] = self.good_parts(table)
+            files = parts[table]
             if files:
                 src = f"read_parquet({_sql_list(files)}, union_by_name = true)"
             else:

@@ -3,9 +3,9 @@
 A part is *good* when its footer is readable and every column it has is a column of its table with
 exactly the table's type (:data:`poutine_label.store.tables.SCHEMAS`). A part may lack columns
 added after it was written: the readers add them as NULLs. An extra column, another type, a
-0-byte or truncated file makes the part *bad*. Only footers are read (``pq.read_schema``), and the
-verdict is cached per path, size and modification time, so validating on every ``connect`` costs
-one ``stat`` per part once a process has seen it.
+0-byte or truncated file makes the part *bad*. Only footers are read, and the verdict (with the
+footer's row count, :func:`part_rows`) is cached per path, size and modification time, so
+validating on every ``connect`` costs one ``stat`` per part once a process has seen it.
 
 Every reader of the store (:class:`poutine_label.store.CaptionStore`) refuses a bad part with a
 :class:`StoreError` naming it: a bad part is never mixed into a view, nor silently skipped.
@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,12 +37,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poutine_label.errors import StoreError
-from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_files, run_record_files
+from poutine_label.store.layout import QUARANTINE, TABLES, TMP_SUFFIX, part_files, run_record_files
 
 STALE_TMP_S = 600.0
 REPAIR_HINT = "run `poutine-label store check --repair --store {root}` to quarantine it"
 
 _verdicts: dict[tuple[str, int, int, str], str | None] = {}
+_rows: dict[tuple[str, int, int], int] = {}  # a good footer's row count, keyed like _verdicts
 
 
 @dataclass(frozen=True)
@@ -89,9 +91,10 @@ def part_problem(path: Path, table: str) -> BadPart | None:
         st = path.stat()
     except OSError as exc:
         return BadPart(table, path, "unreadable", exc.strerror or str(exc))
-    key = (str(path), st.st_size, st.st_mtime_ns, table)
+    stat_key = (str(path), st.st_size, st.st_mtime_ns)
+    key = (*stat_key, table)
     if key not in _verdicts:
-        _verdicts[key] = _judge(path, table, SCHEMAS[table])
+        _verdicts[key] = _judge(path, stat_key, SCHEMAS[table])
     verdict = _verdicts[key]
     if verdict is None:
         return None
@@ -99,15 +102,26 @@ def part_problem(path: Path, table: str) -> BadPart | None:
     return BadPart(table, path, kind, reason)
 
 
-def _judge(path: Path, table: str, expected: pa.Schema) -> str | None:
-    if path.stat().st_size == 0:
+def _judge(path: Path, stat_key: tuple[str, int, int], expected: pa.Schema) -> str | None:
+    if stat_key[1] == 0:
         return "unreadable:empty file (0 bytes)"
     try:
-        schema = pq.read_schema(path)
+        with pq.ParquetFile(path) as file:
+            schema, rows = file.schema_arrow, file.metadata.num_rows
     except (OSError, pa.ArrowException) as exc:
         return f"unreadable:{' '.join(str(exc).split())}"
     problem = schema_problem(schema, expected)
-    return None if problem is None else f"schema:{problem}"
+    if problem is not None:
+        return f"schema:{problem}"
+    _rows[stat_key] = rows
+    return None
+
+
+def part_rows(path: Path) -> int:
+    """A part's row count from its footer: the one read to validate it, when unchanged since."""
+    st = path.stat()
+    rows = _rows.get((str(path), st.st_size, st.st_mtime_ns))
+    return pq.read_metadata(path).num_rows if rows is None else rows
 
 
 def data_problem(path: Path, table: str) -> BadPart | None:
@@ -159,10 +173,6 @@ def good_parts(root: Path, table: str) -> list[Path]:
     return parts
 
 
-def run_files(root: Path) -> list[Path]:
-    return run_record_files(root)
-
-
 def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
@@ -180,28 +190,40 @@ def run_record_problem(path: Path) -> str | None:
     return _load_run_record(path)[1]
 
 
-def read_run_records(root: Path) -> list[dict[str, Any]]:
-    """Every run record, or a StoreError naming the first broken one."""
+def run_records(root: Path) -> Iterator[tuple[Path, dict[str, Any]]]:
+    """Every run record that is sound, with its path (broken ones are left out: :func:`run_record_problem`)."""
+    for path in run_record_files(root):
+        record, _ = _load_run_record(path)
+        if record is not None:
+            yield path, record
+
+
+def _checked_run_records(root: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """Every run record with its path, or a StoreError naming the first broken one."""
     records = []
-    for path in run_files(root):
+    for path in run_record_files(root):
         record, problem = _load_run_record(path)
         if record is None:
             raise StoreError(
                 f"{root}/runs/{path.name}: broken run record: {problem}", hint=REPAIR_HINT.format(root=root)
             )
-        records.append(record)
+        records.append((path, record))
     return records
+
+
+def read_run_records(root: Path) -> list[dict[str, Any]]:
+    """Every run record, or a StoreError naming the first broken one."""
+    return [record for _, record in _checked_run_records(root)]
 
 
 def good_run_files(root: Path) -> list[Path]:
     """The run records, or a StoreError naming the first broken one."""
-    read_run_records(root)
-    return run_files(root)
+    return [path for path, _ in _checked_run_records(root)]
 
 
 def temporaries(root: Path) -> list[Path]:
     """Every ``*.tmp`` file of the store, outside the quarantine."""
-    return sorted(p for p in root.rglob(f"*{TMP_SUFFIX}") if "quarantine" not in p.relative_to(root).parts)
+    return sorted(p for p in root.rglob(f"*{TMP_SUFFIX}") if QUARANTINE not in p.relative_to(root).parts)
 
 
 def is_stale(path: Path, now: float | None = None) -> bool:

@@ -43,9 +43,9 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from poutine_label.errors import StoreError
-from poutine_label.store.layout import LOCKS, run_record_files
+from poutine_label.store.integrity import run_records
+from poutine_label.store.layout import LOCKS
 
-LOCKS_DIR = LOCKS
 GATE_NAME = "gate"
 SHARD_GLOB = "shard-*of*.lock"
 CRASHED_ERROR = "the process stopped without closing the run (killed?)"
@@ -154,7 +154,7 @@ def _conflict(scope: LockScope, holder: dict[str, Any], index: int, count: int) 
 def _acquire_one(
     root: Path, scope: LockScope, index: int, count: int, holder: dict[str, Any]
 ) -> tuple[Path, BinaryIO]:
-    folder = root / LOCKS_DIR / scope.key
+    folder = root / LOCKS / scope.key
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / shard_lock_name(index, count)
     with _gate(folder):
@@ -198,7 +198,7 @@ def acquire_run_locks(
     except OSError as exc:
         RunLocks(root, taken).release()
         if exc.errno not in _NO_FLOCK:
-            raise StoreError(f"{root / LOCKS_DIR}: cannot take the run's lock ({exc})") from exc
+            raise StoreError(f"{root / LOCKS}: cannot take the run's lock ({exc})") from exc
         warnings.warn(
             f"{root}: the file system does not support flock ({exc.strerror}); "
             "runs of the same frames into this store are not kept apart",
@@ -241,16 +241,6 @@ def _lock_held_by(root: Path, rel: str, run_id: str) -> bool | None:
         return None
 
 
-def _run_records(root: Path) -> Iterator[tuple[Path, dict[str, Any]]]:
-    for path in run_record_files(root):
-        try:
-            record = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
-            continue  # `store check` reports unreadable records elsewhere; liveness needs a record
-        if isinstance(record, dict):
-            yield path, record
-
-
 def _is_dead(root: Path, record: dict[str, Any], this_host: str) -> bool:
     """A ``running`` record is dead when no live process holds its lock. Without lock files (a
     record written before locks existed, or a file system without flock) it is judged by host and
@@ -273,7 +263,7 @@ def dead_runs(root: str | os.PathLike[str], *, host: str | None = None) -> list[
     this_host = socket.gethostname()
     return [
         str(record.get("run_id", path.stem))
-        for path, record in _run_records(root)
+        for path, record in run_records(root)  # a broken record is `store check`'s to report
         if record.get("status") == "running"
         and (host is None or record.get("host") == host)
         and _is_dead(root, record, this_host)
@@ -286,7 +276,7 @@ def mark_crashed(root: str | os.PathLike[str], run_ids: Iterable[str]) -> list[s
     root = Path(root)
     wanted = set(run_ids)
     marked = []
-    for path, record in _run_records(root):
+    for path, record in run_records(root):
         run_id = str(record.get("run_id", path.stem))
         if run_id not in wanted or record.get("status") != "running":
             continue

@@ -39,12 +39,12 @@ from poutine_label.errors import StoreError
 from poutine_label.store.integrity import (
     bad_parts,
     is_stale,
+    part_rows,
     remove_temporaries,
-    run_files,
     run_record_problem,
     temporaries,
 )
-from poutine_label.store.layout import QUARANTINE, RUNS, TABLES, TMP_SUFFIX, part_files
+from poutine_label.store.layout import QUARANTINE, RUNS, TABLES, TMP_SUFFIX, part_files, run_record_files
 from poutine_label.store.locks import dead_runs, mark_crashed
 from poutine_label.store.tables import SCHEMAS
 from poutine_label.store.writer import _fsync_dir
@@ -160,7 +160,7 @@ def compact(root: Path, *, target_rows: int = 200_000) -> CompactReport:
 
 
 def _rows(parts: list[Path]) -> int:
-    return sum(pq.read_metadata(p).num_rows for p in parts)
+    return sum(part_rows(p) for p in parts)
 
 
 def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
@@ -179,12 +179,12 @@ def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
                 (unreadable if bad[part].kind == "unreadable" else schema).append(entry)
                 continue
             try:
-                rows[table] += pq.read_metadata(part).num_rows
+                rows[table] += part_rows(part)  # the footer read to validate it
             except (OSError, pa.ArrowException) as exc:  # changed since it was validated
                 unreadable.append({"part": str(part.relative_to(root)), "reason": str(exc)})
     broken_runs = [
         {"run": str(path.relative_to(root)), "reason": problem}
-        for path in run_files(root)
+        for path in run_record_files(root)
         if (problem := run_record_problem(path)) is not None
     ]
     tmps = temporaries(root)
@@ -227,7 +227,7 @@ def repair(root: Path, *, deep: bool = False) -> dict[str, Any]:
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
     target = root / QUARANTINE / stamp
     bad = [b.path for table in TABLES for b in bad_parts(root, table, deep=deep)]
-    bad += [p for p in run_files(root) if run_record_problem(p) is not None]
+    bad += [p for p in run_record_files(root) if run_record_problem(p) is not None]
     moved = []
     for path in bad:
         rel = path.relative_to(root)

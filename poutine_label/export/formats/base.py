@@ -175,6 +175,15 @@ def write_text_file(path: Path, text: str) -> Path:
     return path
 
 
+def write_reward_module(out_dir: Path, task: str, file_name: str, source: str) -> dict[str, str]:
+    """A GRPO export's reward module, for :meth:`FormatWriter.extra_files`: writes ``source`` as
+    ``out_dir/file_name`` and returns ``{"reward": file_name}``; another task gets nothing."""
+    if task != "grpo":
+        return {}
+    write_text_file(Path(out_dir) / file_name, source)
+    return {"reward": file_name}
+
+
 class JsonLinesWriter(FormatWriter):
     """One JSON object per line."""
 

@@ -21,7 +21,7 @@ from poutine_label.export.formats.base import (
     FormatWriter,
     JsonLinesWriter,
     check_string_record,
-    write_text_file,
+    write_reward_module,
 )
 from poutine_label.export.samples import ExportError, Sample
 
@@ -88,7 +88,4 @@ class SwiftWriter(JsonLinesWriter):
     @classmethod
     def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
         """GRPO: the reward plugin, once per export (it names no file)."""
-        if task != "grpo":
-            return {}
-        write_text_file(Path(out_dir) / REWARD_FILE, REWARD_SOURCE)
-        return {"reward": REWARD_FILE}
+        return write_reward_module(out_dir, task, REWARD_FILE, REWARD_SOURCE)

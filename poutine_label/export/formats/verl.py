@@ -23,7 +23,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from poutine_label.export.formats.base import FormatWriter, check_string_record, write_text_file
+from poutine_label.export.formats.base import FormatWriter, check_string_record, write_reward_module
 from poutine_label.export.formats.parquet import (
     IMAGES_FEATURE,
     IMAGES_TYPE,
@@ -143,7 +143,4 @@ class VerlWriter(FormatWriter):
     @classmethod
     def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
         """GRPO: the reward module, once per export (it names no file)."""
-        if task != "grpo":
-            return {}
-        write_text_file(Path(out_dir) / REWARD_FILE, REWARD_SOURCE)
-        return {"reward": REWARD_FILE}
+        return write_reward_module(out_dir, task, REWARD_FILE, REWARD_SOURCE)
