@@ -109,22 +109,31 @@ class NightReader(FramesJsonlReader):
 '''
 
 
+def _forget_variants():
+    """Drop the prompts and reader-shipped variants found so far (readers were just (un)installed)."""
+    from poutine_label.prompts import shipped_variants
+
+    shipped_variants.cache_clear()
+    load_prompt.cache_clear()
+
+
+def _ship_reader(site, name, module, cls, source):
+    """Install reader ``name`` (``module:cls``, written from ``source``) under ``site``; forget the variants."""
+    from poutine_label.testing.distributions import install_distribution
+
+    install_distribution(site, name, {"poutine_label.readers": {name: f"{module}:{cls}"}}, {module: source})
+    _forget_variants()
+
+
 @pytest.fixture
 def night_reader(tmp_path):
-    from poutine_label.prompts import shipped_variants
-    from poutine_label.testing.distributions import install_distribution, uninstall
+    from poutine_label.testing.distributions import uninstall
 
     site = tmp_path / "site"
-    install_distribution(
-        site, "night-fleet", {"poutine_label.readers": {"night-fleet": "night_reader:NightReader"}},
-        {"night_reader": NIGHT_READER},
-    )  # fmt: skip
-    shipped_variants.cache_clear()
-    load_prompt.cache_clear()
+    _ship_reader(site, "night-fleet", "night_reader", "NightReader", NIGHT_READER)
     yield site
     uninstall(site)
-    shipped_variants.cache_clear()
-    load_prompt.cache_clear()
+    _forget_variants()
 
 
 def test_a_reader_ships_its_own_prompt_variant(night_reader):
@@ -181,17 +190,11 @@ def test_a_run_captions_frames_of_a_shipped_variant(
 
 def test_two_readers_shipping_one_variant_differently_is_an_error(night_reader, tmp_path):
     from poutine_label.errors import ConfigError
-    from poutine_label.prompts import shipped_variants
-    from poutine_label.testing.distributions import install_distribution, uninstall
+    from poutine_label.testing.distributions import uninstall
 
     other = NIGHT_READER.replace("infrared images", "thermal images").replace("NightReader", "OtherReader")
     site = tmp_path / "site2"
-    install_distribution(
-        site, "other-fleet", {"poutine_label.readers": {"other-fleet": "other_reader:OtherReader"}},
-        {"other_reader": other},
-    )  # fmt: skip
-    shipped_variants.cache_clear()
-    load_prompt.cache_clear()
+    _ship_reader(site, "other-fleet", "other_reader", "OtherReader", other)
     try:
         with pytest.raises(ConfigError, match=r"night-fleet.*other-fleet|other-fleet.*night-fleet"):
             load_prompt("annotation", "night")

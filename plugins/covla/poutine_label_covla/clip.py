@@ -50,11 +50,6 @@ class ClipFrames:
     _kept: Kept | None = field(default=None, init=False, repr=False)
     _lost: str | None = field(default=None, init=False, repr=False)  # why wanted frames are missing
 
-    @property
-    def is_read(self) -> bool:
-        """Whether the pass has run (a load did it, or :meth:`read`)."""
-        return self._kept is not None
-
     def read(self) -> None:
         """Run the single pass now, if it has not run yet."""
         if self._kept is None:

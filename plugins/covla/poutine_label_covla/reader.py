@@ -150,6 +150,7 @@ class CovlaReader(Reader):
             raise ConfigError(f"covla: stride_s must be positive, got {self.options.stride_s}")
         self.stride_frames = max(1, round(self.options.stride_s * FPS))
         self.decode_stats = DecodeStats()  # summed over the clips decoded so far (the benchmark reads it)
+        self._found: Layout | None = None  # see _layout
 
     # ------------------------------------------------------------------ contract
     def splits(self) -> list[str]:
@@ -159,7 +160,7 @@ class CovlaReader(Reader):
         if split not in (None, SPLIT):
             return []
         try:
-            layout = discover(self.root, self.layout_option, self.mini_source)
+            layout = self._layout()
         except (FileNotFoundError, ValueError):
             return []  # iter_frames(split, ()) reports why
         return [scene.scenario_id for scene in layout.scenes]
@@ -171,7 +172,7 @@ class CovlaReader(Reader):
             return
         wanted = None if scenarios is None else set(scenarios)
         try:
-            layout = discover(self.root, self.layout_option, self.mini_source)
+            layout = self._layout()
         except (FileNotFoundError, ValueError) as exc:
             if not wanted:
                 yield ReaderIssue(str(self.root), "", str(exc))
@@ -184,6 +185,14 @@ class CovlaReader(Reader):
             if wanted is not None and scene.scenario_id not in wanted:
                 continue  # another partition's clip: not even its states file is read
             yield from self._scene(layout, scene)
+
+    def _layout(self) -> Layout:
+        """The release's scenes, found once per reader (``scenarios`` lists them, then each
+        partition's ``iter_frames`` reads its own). Raises ``FileNotFoundError`` or ``ValueError``
+        for a folder that is not a CoVLA release."""
+        if self._found is None:
+            self._found = discover(self.root, self.layout_option, self.mini_source)
+        return self._found
 
     @classmethod
     def write_sample(cls, directory: Path) -> Path | None:

@@ -161,14 +161,13 @@ class VideoClip:
             pass
 
 
-def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> tuple[Kept, int]:
-    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames and the PNG count.
+def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> Kept:
+    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames.
 
     The frames go into ``kept`` (a new dict when None) as they are read, so a caller that passes
     one still has those read before a :class:`MediaError` (a truncated or corrupt archive).
     """
     kept = {} if kept is None else kept
-    count = 0
     last = None
     try:
         with tarfile.open(path, mode="r|gz") as archive:
@@ -176,7 +175,6 @@ def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> tuple[Ke
                 match = _PNG_NAME.search(member.name)
                 if not member.isfile() or match is None:
                     continue
-                count += 1
                 last = index = int(match.group(1))
                 roles = wants.get(index)
                 if not roles:
@@ -189,7 +187,7 @@ def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> tuple[Ke
                     kept[index] = {r: apply_resize(img, r) for r in roles}
     except (tarfile.TarError, EOFError, zlib.error, OSError, ValueError) as exc:
         raise MediaError(last, f"cannot read the image archive ({exc})") from exc
-    return kept, count
+    return kept
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,7 +231,7 @@ class ArchiveFrameImage:
 
     def load(self, resize: Resize | None = None) -> Image.Image:
         try:
-            kept, _ = read_archive(self.path, {self.index: (resize,)})
+            kept = read_archive(self.path, {self.index: (resize,)})
         except MediaError as exc:
             raise OSError(f"{self.path}: {exc.reason}") from exc
         if self.index not in kept:

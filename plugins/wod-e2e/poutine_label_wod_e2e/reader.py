@@ -43,7 +43,7 @@ from collections import OrderedDict, defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 from PIL import Image
 from pydantic import Field
@@ -116,11 +116,12 @@ def _shard_order(p: IndexProblem) -> tuple[str, int]:
     return p.shard.name, p.offset
 
 
-def _group(
-    entries: list[IndexEntry],
-) -> tuple[dict[str, dict[str, dict[int, IndexEntry]]], dict[str, list[ReaderIssue]]]:
+Sequences = dict[str, dict[str, dict[int, IndexEntry]]]  # split -> sequence id -> frame index -> record
+
+
+def _group(entries: list[IndexEntry]) -> tuple[Sequences, dict[str, list[ReaderIssue]]]:
     """split -> sequence id -> frame index -> record; a second copy of a frame is reported, not used."""
-    sequences: dict[str, dict[str, dict[int, IndexEntry]]] = defaultdict(lambda: defaultdict(dict))
+    sequences: Sequences = defaultdict(lambda: defaultdict(dict))
     duplicates: dict[str, list[ReaderIssue]] = defaultdict(list)
     for e in entries:
         first = sequences[e.shard.split][e.seq_id].setdefault(e.frame_index, e)
@@ -129,6 +130,12 @@ def _group(
             key = str(FrameKey(DATASET, e.shard.split, e.seq_id, e.frame_index))
             duplicates[e.shard.split].append(ReaderIssue(*_where(e), reason, key=key))
     return sequences, duplicates
+
+
+class _Grouped(NamedTuple):
+    problems: list[IndexProblem]
+    sequences: Sequences
+    duplicates: dict[str, list[ReaderIssue]]
 
 
 # ------------------------------------------------------------------------------- lazy images
@@ -219,6 +226,8 @@ class WodE2EReader(Reader):
         self.records = RecordCache()
         self.index_stats = IndexStats()
         self._clusters: dict[str, str] | None = None
+        # (split, the folder's shards) -> its index grouped: see _grouped
+        self._grouped_memo: tuple[tuple[str | None, tuple[Shard, ...]], _Grouped] | None = None
 
     # ---------------------------------------------------------------- discovery
     def _shards(self) -> list[Shard]:
@@ -242,6 +251,16 @@ class WodE2EReader(Reader):
         self.index_stats = index.stats
         return index
 
+    def _grouped(self, split: str | None) -> _Grouped:
+        """``index(split)``'s problems and its records grouped by sequence (:func:`_group`), kept
+        while the folder's shards (names, sizes, mtimes) stay the same: ``scenarios``,
+        ``iter_frames`` and ``count_frames`` of one run load and group the index once."""
+        key = (split, tuple(self._shards()))
+        if self._grouped_memo is None or self._grouped_memo[0] != key:
+            index = self.index(split)
+            self._grouped_memo = key, _Grouped(index.problems, *_group(index.entries))
+        return self._grouped_memo[1]
+
     def _cluster_map(self) -> tuple[dict[str, str], ReaderIssue | None]:
         if self._clusters is not None:
             return self._clusters, None
@@ -263,18 +282,17 @@ class WodE2EReader(Reader):
 
     # ---------------------------------------------------------------- frames
     def scenarios(self, split: str | None = None) -> list[str] | None:
-        sequences, _ = _group(self.index(split).entries)
+        sequences = self._grouped(split).sequences
         return [seq_id for split_name in SPLITS for seq_id in sorted(sequences[split_name])]
 
     def iter_frames(
         self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
         wanted = None if scenarios is None else set(scenarios)
-        index = self.index(split)
+        problems, sequences, duplicates = self._grouped(split)
         clusters, cluster_issue = self._cluster_map()
         if cluster_issue is not None and not wanted:
             yield cluster_issue
-        sequences, duplicates = _group(index.entries)
         listed = {seq_id for seqs in sequences.values() for seq_id in seqs}
 
         def ours(issue: ReaderIssue) -> bool:
@@ -288,8 +306,7 @@ class WodE2EReader(Reader):
             return seq_id in wanted if seq_id in listed else not wanted
 
         for split_name in SPLITS:
-            problems = sorted((p for p in index.problems if p.shard.split == split_name), key=_shard_order)
-            for p in problems:
+            for p in sorted((p for p in problems if p.shard.split == split_name), key=_shard_order):
                 issue = ReaderIssue(*_where(p), p.reason, key=self._key_hint(split_name, p.name))
                 if ours(issue):
                     yield issue
@@ -311,7 +328,7 @@ class WodE2EReader(Reader):
         Builds the index if it is not cached yet, so a caller that counts first (the run's ETA)
         also warms the cache for worker processes opening their own readers.
         """
-        sequences, _ = _group(self.index(split).entries)
+        sequences = self._grouped(split).sequences
         return sum(
             len(self.annotation_indices(frames)) for seqs in sequences.values() for frames in seqs.values()
         )

@@ -215,29 +215,33 @@ def test_a_changed_shard_is_rescanned_alone(wod, cache, tmp_path):
     assert f"{touched.name}.parquet" not in os.listdir(reader.index_stats.cache_dir)
 
 
+def test_one_reader_loads_the_index_once_while_its_shards_stay_the_same(wod, cache, tmp_path, monkeypatch):
+    root = wod_fixtures.copy_dataset(wod, tmp_path / "ds")
+    reader = open_reader("wod-e2e", root)
+    loads, load = [], reader.index
+    monkeypatch.setattr(reader, "index", lambda split=None: loads.append(split) or load(split))
+    listed = reader.scenarios()
+    assert [str(f.key) for f in reader.iter_frames(None, listed)] == [t.key for t in wod.frames]
+    assert reader.count_frames() == len(wod.frames) and loads == [None]
+    touched = root / wod.shards[0].name
+    st = touched.stat()
+    os.utime(touched, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    assert reader.count_frames() == len(wod.frames) and loads == [None, None]
+    assert reader.index_stats.scanned == [touched.name]
+
+
+def run_cli(root, store, *options):
+    """``poutine-label run --dataset wod-e2e --root ROOT --store STORE --format json OPTIONS...``."""
+    args = ["run", "--dataset", "wod-e2e", "--root", str(root), "--store", str(store), "--format", "json"]
+    return CliRunner().invoke(app, [*args, *options])
+
+
 def test_run_end_to_end_with_the_scripted_engine(wod, cache, tmp_path, scripted_engine):
     from poutine_label.pipeline import NO_FUTURE_REASON
     from poutine_label.store import CaptionStore
 
     store = tmp_path / "store"
-    result = CliRunner().invoke(
-        app,
-        [
-            "run",
-            "--dataset",
-            "wod-e2e",
-            "--root",
-            str(wod.root),
-            "--store",
-            str(store),
-            "--engine",
-            "scripted",
-            "--model",
-            "scripted-model",
-            "--format",
-            "json",
-        ],
-    )
+    result = run_cli(wod.root, store, "--engine", "scripted", "--model", "scripted-model")
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     # without --split: the training split only, as the paper captioned WOD-E2E
@@ -245,12 +249,8 @@ def test_run_end_to_end_with_the_scripted_engine(wod, cache, tmp_path, scripted_
     assert (report["captions"], report["skipped"], report["bad_input"]) == (training, 0, 0)
     assert {r["split"] for r in CaptionStore.open(store).iter_captions()} == {"training"}
     for split in ("val", "test"):
-        result = CliRunner().invoke(
-            app,
-            [
-                *("run", "--dataset", "wod-e2e", "--root", str(wod.root), "--store", str(store)),
-                *("--engine", "scripted", "--model", "scripted-model", "--format", "json", "--split", split),
-            ],
+        result = run_cli(
+            wod.root, store, "--engine", "scripted", "--model", "scripted-model", "--split", split
         )
         assert result.exit_code == 0, result.output
     tests = sum(t.future is None for t in wod.frames)
@@ -267,29 +267,11 @@ def test_run_end_to_end_with_the_scripted_engine(wod, cache, tmp_path, scripted_
 def test_run_with_the_tiny_transformers_model(wod, cache, tmp_path, tiny_model_dir):
     pytest.importorskip("torch")
     store = tmp_path / "store"
-    result = CliRunner().invoke(
-        app,
-        [
-            "run",
-            "--dataset",
-            "wod-e2e",
-            "--root",
-            str(wod.root),
-            "--store",
-            str(store),
-            "--engine",
-            "transformers",
-            "--model",
-            str(tiny_model_dir),
-            "--split",
-            "val",
-            "--limit",
-            "1",
-            "--max-attempts",
-            "1",
-            "--format",
-            "json",
-        ],
+    result = run_cli(
+        wod.root,
+        store,
+        *("--engine", "transformers", "--model", str(tiny_model_dir)),
+        *("--split", "val", "--limit", "1", "--max-attempts", "1"),
     )
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)

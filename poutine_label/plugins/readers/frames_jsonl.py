@@ -190,7 +190,7 @@ class FramesJsonlReader(Reader):
         wanted = None if scenarios is None else set(scenarios)
         for lineno, rec in self._records():
             if isinstance(rec, ReaderIssue):  # a line with no readable scenario: the file's issue
-                if wanted is None or not wanted:
+                if not wanted:
                     yield rec
                 continue
             if split is not None and rec.get("split") != split:
