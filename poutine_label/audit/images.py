@@ -57,7 +57,9 @@ class ReportImages:
         config = self.runs.get(run_id, {})
         dataset = self.dataset_override or config.get("dataset")
         root = str(self.root_override) if self.root_override else config.get("root")
-        if not dataset or not root:
+        if not (
+            isinstance(dataset, str) and isinstance(root, str) and dataset and root
+        ):  # a record from outside
             return f"run {run_id} has no dataset record (pass --dataset and --root)"
         key = (dataset, root)
         if key not in self._readers:
@@ -103,4 +105,4 @@ def _run_configs(store: CaptionStore) -> dict[str, dict[str, Any]]:
         rows = store.connect().execute("SELECT run_id, config FROM runs").fetchall()
     except duckdb.Error:  # no run records (the empty stub view has no config column)
         return {}
-    return {run_id: dict(config or {}) for run_id, config in rows}
+    return {run_id: config for run_id, config in rows if isinstance(config, dict)}

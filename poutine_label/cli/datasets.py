@@ -10,7 +10,7 @@ import typer
 
 from poutine_label.cli.options import MAX_IMAGE_PIXELS_HELP
 from poutine_label.cli.options import reader_options as build_reader_options
-from poutine_label.cli.output import OutputFormat, emit_json_line, emit_plugins, stderr
+from poutine_label.cli.output import OutputFormat, emit_json_line, emit_plugins, safe_text, stderr
 from poutine_label.datasets import dump_frames
 from poutine_label.errors import DatasetError
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
@@ -61,7 +61,7 @@ def dump(
         issues += 1
         if strict:
             raise DatasetError(item.file, item.record, item.reason, hint="drop --strict to skip bad input")
-        err.print(f"skipped: {item}", markup=False, highlight=False)
+        err.print(safe_text(f"skipped: {item}"))
     sys.stdout.flush()
     if issues:
-        err.print(f"{issues} bad input record(s) skipped", markup=False)
+        err.print(f"{issues} bad input record(s) skipped")

@@ -1,20 +1,63 @@
-"""``poutine-label export sft|grpo``: trainer datasets (LLaMA-Factory, ms-swift, TRL, verl)."""
+"""``poutine-label export sft|grpo``: trainer datasets (LLaMA-Factory, ms-swift, TRL, verl).
+
+SIGTERM and SIGHUP stop an export as an exception would: its temporaries are removed, no file
+is half-written, and the exit code is 128 + the signal (143, 129). What SIGKILL leaves, the next
+export into the folder removes (:mod:`poutine_label.export.tmpfiles`).
+"""
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
+from types import FrameType
 from typing import Annotated
 
 import typer
 
 from poutine_label.cli.options import parse_kv, size_option
-from poutine_label.cli.output import emit_json, stderr
+from poutine_label.cli.output import emit_json, safe_text, stderr
 from poutine_label.export import Conditioning, export_grpo, export_sft, resolve_dataset
 from poutine_label.export.exporter import DEFAULT_CAPTION_SHARE, sft_summary_line
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+class Terminated(SystemExit):
+    """Raised in the main thread by SIGTERM or SIGHUP; its code is 128 + the signal number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(128 + signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated(signum)
+
+
+@contextmanager
+def stopped_by_signals() -> Iterator[None]:
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` while an export writes, so the cleanup of
+    its temporaries runs (by default these signals end the process at once, cleanup skipped)."""
+    try:
+        previous = {sig: signal.signal(sig, _raise_terminated) for sig in STOP_SIGNALS}
+    except ValueError:  # not the main thread: signals cannot be caught here
+        yield
+        return
+    try:
+        yield
+    except Terminated as exc:
+        name = signal.Signals(exc.signum).name
+        stderr().print(f"export stopped by {name}: no file half-written, its temporaries removed; re-run it")
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class SftFormat(StrEnum):
@@ -98,23 +141,24 @@ def sft(
     """
     caption_store = CaptionStore.open(store) if store is not None else None
     spec = resolve_dataset(caption_store, dataset, root, parse_kv(reader_opt, "--reader-opt") or None)
-    summary = export_sft(
-        out,
-        spec,
-        caption_store,
-        format=format.value,
-        name=name,
-        splits=split,
-        fraction=fraction,
-        caption_share=caption_share,
-        seed=seed,
-        conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
-        max_size=size_option(max_size, "--max-size"),
-        drop_flagged=drop_flagged,
-        tokenizer=tokenizer,
-    )
+    with stopped_by_signals():
+        summary = export_sft(
+            out,
+            spec,
+            caption_store,
+            format=format.value,
+            name=name,
+            splits=split,
+            fraction=fraction,
+            caption_share=caption_share,
+            seed=seed,
+            conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
+            max_size=size_option(max_size, "--max-size"),
+            drop_flagged=drop_flagged,
+            tokenizer=tokenizer,
+        )
     emit_json(summary)
-    stderr().print(sft_summary_line(summary), markup=False, highlight=False)
+    stderr().print(safe_text(sft_summary_line(summary), multiline=True))
     _print_issues(summary)
 
 
@@ -146,18 +190,19 @@ def grpo(
     """
     caption_store = CaptionStore.open(store) if store is not None else None
     spec = resolve_dataset(caption_store, dataset, root, parse_kv(reader_opt, "--reader-opt") or None)
-    summary = export_grpo(
-        out,
-        spec,
-        format=format.value,
-        name=name,
-        splits=split,
-        held_out=held_out,
-        seed=seed,
-        conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
-        max_size=size_option(max_size, "--max-size"),
-        tokenizer=tokenizer,
-    )
+    with stopped_by_signals():
+        summary = export_grpo(
+            out,
+            spec,
+            format=format.value,
+            name=name,
+            splits=split,
+            held_out=held_out,
+            seed=seed,
+            conditioning=Conditioning(intent=not (no_history or no_intent), past=not no_history),
+            max_size=size_option(max_size, "--max-size"),
+            tokenizer=tokenizer,
+        )
     emit_json(summary)
     lengths = summary["lengths"]
     stderr().print(
@@ -173,6 +218,6 @@ def _print_issues(summary: dict) -> None:
     """The bad input an export skipped, on stderr (the summary keeps the first 20 too)."""
     err = stderr()
     for issue in summary["issues"]:
-        err.print(f"skipped bad input: {issue}", markup=False, highlight=False)
+        err.print(safe_text(f"skipped bad input: {issue}"))
     if summary["reader_issues"] > len(summary["issues"]):
         err.print(f"... and {summary['reader_issues'] - len(summary['issues'])} more", markup=False)

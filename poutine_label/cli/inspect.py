@@ -19,7 +19,7 @@ from poutine_label.audit.report import GALLERIES, ReportOptions, build_report
 from poutine_label.audit.rules import RULES
 from poutine_label.audit.sql import run_query
 from poutine_label.audit.summary import summarize
-from poutine_label.cli.output import OutputFormat, emit_json, stderr, stdout, table
+from poutine_label.cli.output import OutputFormat, emit_json, safe_text, stderr, stdout, table
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Audit the captions of a store.", no_args_is_help=True)
@@ -305,7 +305,7 @@ def report(
     options = ReportOptions(gallery=gallery, limit=limit, seed=seed, rule=rule, root=root, dataset=dataset)
     result = build_report(CaptionStore.open(store), out, options)
     for reason, count in result["missing_reasons"].items():
-        stderr().print(f"{count} image(s) shown as placeholders: {reason}", markup=False)
+        stderr().print(safe_text(f"{count} image(s) shown as placeholders: {reason}"))
     if fmt is OutputFormat.json:
         emit_json(result)
         return

@@ -17,6 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from poutine_label.cli.output import safe_text
 from poutine_label.pipeline import RunReport
 
 
@@ -109,4 +110,4 @@ class RunProgress:
             print(json.dumps(fields), file=sys.stderr, flush=True)
         else:
             text = "  ".join(f"{k}={v}" for k, v in fields.items() if k not in ("event", "run_id"))
-            print(f"[poutine-label] {text}", file=sys.stderr, flush=True)
+            print(safe_text(f"[poutine-label] {text}"), file=sys.stderr, flush=True)

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from poutine_label.cli.options import parse_kv
-from poutine_label.cli.output import OutputFormat, emit_json, stderr, stdout, table
+from poutine_label.cli.output import OutputFormat, emit_json, safe_text, stderr, stdout, table
 from poutine_label.export.scoring import rated_frames, read_predictions, score_predictions
 from poutine_label.export.source import DatasetSpec
 
@@ -41,7 +41,7 @@ def score_command(
     problems = {k: v for k, v in data["problems"].items() if v}
     for kind, items in problems.items():
         count = data[kind]
-        stderr().print(f"{count} {kind}: {', '.join(items[:5])}{' ...' if count > 5 else ''}", markup=False)
+        stderr().print(safe_text(f"{count} {kind}: {', '.join(items[:5])}{' ...' if count > 5 else ''}"))
     if format == OutputFormat.json:
         emit_json(data)
         return

@@ -7,12 +7,15 @@ the format writes the files its trainer needs beside them (a reward module, a da
 :meth:`FormatWriter.extra_files`). Nothing here names a format: the format is the caller's
 choice (the CLI's default) and everything format-specific lives in its writer. A summary of what
 was selected is returned and recorded in the export folder's ``export.json``.
+
+Every file is written to a temporary and renamed into place; an exception removes the
+temporaries, and an export first removes those a killed one left in its folder (listed in the
+summary's ``stale_temporaries_removed``; :mod:`~poutine_label.export.tmpfiles`).
 """
 
 from __future__ import annotations
 
 import json
-import os
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +30,7 @@ from poutine_label.export.lengths import LengthMeter
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
+from poutine_label.export.tmpfiles import remove_stale_temporaries, write_atomic
 from poutine_label.frames import Frame
 from poutine_label.store import CaptionStore
 
@@ -59,23 +63,35 @@ def _record_manifest(out_dir: Path, entry: str, summary: dict[str, Any]) -> None
     if not isinstance(manifest.get("exports"), dict):
         manifest = {"exports": {}}
     manifest["exports"][entry] = summary
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    text = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
+    write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
-def _write_all(writers: dict[str, FormatWriter], parts: dict[str, list[Sample]]) -> dict[str, str]:
-    """Write every part, then move all files into place: a failure leaves none of them behind."""
+def _clear_stale(out_dir: Path) -> list[str]:
+    """Remove the temporaries a killed export left in ``out_dir``; their relative paths."""
+    return remove_stale_temporaries(out_dir) if out_dir.is_dir() else []
+
+
+def _write_all(
+    make: Callable[[str], FormatWriter], parts: dict[str, list[Sample]]
+) -> dict[str, FormatWriter]:
+    """A writer per part (``make(split)``): write every part, then move all files into place; a
+    failure on the way leaves no temporary behind (files already moved in place are complete)."""
+    writers: dict[str, FormatWriter] = {}
     try:
+        for split in parts:
+            writers[split] = make(split)
         for split, writer in writers.items():
             for sample in parts[split]:
                 writer.add(sample)
             writer.finish()
+        for writer in writers.values():
+            writer.commit()
     except BaseException:
         for writer in writers.values():
             writer.abort()
         raise
-    return {split: writer.commit().name for split, writer in writers.items()}
+    return writers
 
 
 def _extra_files(
@@ -135,6 +151,7 @@ def export_sft(
     _check_unit("caption share", caption_share, open_low=False)
     out_dir = Path(out_dir)
     writer_cls = writer_class(format, "sft")
+    stale = _clear_stale(out_dir)
     captions = (
         CaptionIndex.load(store, drop_flagged=drop_flagged) if store is not None else CaptionIndex.empty()
     )
@@ -142,11 +159,11 @@ def export_sft(
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
     lengths = LengthMeter.for_images(builder.images, tokenizer)
-    writer = writer_cls(out_dir, name, "sft")
     stats = WalkStats()
     counts: Counter[str] = Counter()
     pool_keys_captioned: set[str] = set()
     datasets: set[str] = set()
+    writer = writer_cls(out_dir, name, "sft")
     try:
         for scenario, frames in scenario_groups(reader, chosen_splits, stats):
             counts["scenarios"] += 1
@@ -229,6 +246,7 @@ def export_sft(
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
         "issues": stats.issues,  # the first 20, each naming its file and record
+        "stale_temporaries_removed": stale,
         "lengths": lengths.to_json(),
         "warnings": _sft_warnings(per_dataset, share, store is not None),
         "settings": {
@@ -315,6 +333,7 @@ def export_grpo(
         raise ConfigError(f"--held-out must be >= 0, got {held_out}")
     out_dir = Path(out_dir)
     writer_cls = writer_class(format, "grpo")
+    stale = _clear_stale(out_dir)
     reader = spec.open(max_size)
     chosen_splits = choose_splits(reader, splits, None)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
@@ -345,8 +364,8 @@ def export_grpo(
     parts = {"train": [s for k, v in by_scenario.items() if k not in held for s in v]}
     if held:
         parts["heldout"] = [s for k, v in by_scenario.items() if k in held for s in v]
-    writers = {split: writer_cls(out_dir, f"{name}-{split}", "grpo", split) for split in parts}
-    files = _write_all(writers, parts)
+    writers = _write_all(lambda split: writer_cls(out_dir, f"{name}-{split}", "grpo", split), parts)
+    files = {split: writer.path.name for split, writer in writers.items()}
     files |= _extra_files(writer_cls, out_dir, "grpo", list(writers.values()), set(files))
     all_samples = [s for v in parts.values() for s in v]
     summary = {
@@ -364,6 +383,7 @@ def export_grpo(
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
         "issues": stats.issues,  # the first 20, each naming its file and record
+        "stale_temporaries_removed": stale,
         "lengths": lengths.to_json(),
         "settings": {
             "held_out": held_out,

@@ -14,6 +14,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from poutine_label.export.tmpfiles import write_atomic
 from poutine_label.frames import View
 from poutine_label.hashing import bytes_hash
 from poutine_label.images import ImagePolicy, Resize
@@ -67,9 +68,7 @@ class ImageWriter:
         path = self.out_dir / rel
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_bytes(data)
-            tmp.replace(path)
+            write_atomic(path, lambda tmp: tmp.write_bytes(data))
         self.paths.add(rel)
         self.sizes[rel] = img.size
         self._recent[ref] = rel

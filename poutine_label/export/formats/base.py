@@ -2,7 +2,8 @@
 
 A writer converts each :class:`~poutine_label.export.samples.Sample` into its trainer's record,
 checks the record, and appends it to a temporary file that is renamed into place on success; a
-record that fails a check aborts the export and nothing half-written is left behind.
+record that fails a check (or any other exception) aborts the export and nothing half-written is
+left behind (:mod:`~poutine_label.export.tmpfiles` names the temporaries).
 
 Files a trainer needs beside the records (a reward module to point it at, a dataset registry that
 names the record files) come from the writer class too: :meth:`FormatWriter.extra_files` runs once
@@ -21,6 +22,7 @@ from typing import Any, ClassVar, TextIO
 
 from poutine_label.export.samples import ExportError, Sample, check_roles
 from poutine_label.export.sft import IMAGE_TAG
+from poutine_label.export.tmpfiles import temporary_for, write_atomic
 
 Block = dict[str, str]
 
@@ -97,7 +99,7 @@ class FormatWriter(ABC):
         self.task = task
         self.split = split  # the export's own split: "train", or "heldout" for GRPO
         self.path = self.out_dir / f"{stem}{self.extension}"
-        self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self.tmp = temporary_for(self.path)
         self.count = 0
 
     @property
@@ -135,8 +137,12 @@ class FormatWriter(ABC):
             raise
 
     def commit(self) -> Path:
-        """Move the finished file into place."""
-        os.replace(self.tmp, self.path)
+        """Move the finished file into place (or remove it, if that fails)."""
+        try:
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
         return self.path
 
     def close(self) -> Path:
@@ -169,10 +175,7 @@ class FormatWriter(ABC):
 
 def write_text_file(path: Path, text: str) -> Path:
     """Write ``text`` through a temporary file renamed into place (no half-written file is left)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def write_reward_module(out_dir: Path, task: str, file_name: str, source: str) -> dict[str, str]:
