@@ -30,7 +30,7 @@ from poutine_label.export.lengths import LengthMeter
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
-from poutine_label.export.tmpfiles import remove_stale_temporaries, write_atomic
+from poutine_label.export.tmpfiles import is_output_error, remove_stale_temporaries, write_atomic
 from poutine_label.frames import Frame
 from poutine_label.store import CaptionStore
 
@@ -106,10 +106,13 @@ def _extra_files(
 
 
 def _built(stats: WalkStats, frame: Frame, build: Callable[..., Sample], *args: Any) -> Sample | None:
-    """A sample, or None when one of its images does not decode (named in the summary's issues)."""
+    """A sample, or None when one of its images does not decode (named in the summary's issues);
+    a full or read-only export disk ends the export."""
     try:
         return build(frame, *args)
     except Exception as exc:  # a decoder may raise anything on bad bytes: one frame is lost
+        if is_output_error(exc):
+            raise
         file, record = frame.where()
         where = f"{file} [{record}]" if record else file
         stats.add_issue(f"{where}: image preparation failed: {type(exc).__name__}: {exc}")

@@ -7,14 +7,19 @@ lost node) cannot remove its own, so an export first removes, from its output fo
 ``images/`` folders, the temporaries that this host's processes left and that are no longer
 alive. A temporary of a live process, or of another host (the folder on a shared filesystem),
 is left alone: that export may still be writing it.
+
+A full or read-only disk (:data:`OUTPUT_ERRNOS`) is a problem of the folder written to, never of
+the frame being exported: it ends the export (a frame whose image does not decode is skipped).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 TMP_SUFFIX = ".tmp"
@@ -22,6 +27,23 @@ IMAGES_DIR = "images"
 # the host in a file name: letters, digits and dashes only, so the name parses back
 HOST = re.sub(r"[^A-Za-z0-9-]+", "-", socket.gethostname()).strip("-") or "host"
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<host>[A-Za-z0-9-]+)\.(?P<pid>[0-9]+)\.tmp$")
+OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS})
+
+
+def is_output_error(exc: BaseException) -> bool:
+    """A full disk or quota, or a read-only filesystem: the export cannot go on."""
+    return isinstance(exc, OSError) and exc.errno in OUTPUT_ERRNOS
+
+
+@contextmanager
+def naming(path: Path) -> Iterator[None]:
+    """An OSError raised without a file name (``write()`` on a full disk) names ``path``."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is None and exc.errno is not None:
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
 
 
 def temporary_for(path: Path) -> Path:
@@ -33,7 +55,8 @@ def write_atomic(path: Path, write: Callable[[Path], object]) -> Path:
     """``write(temporary)``, then rename it to ``path``; on any exception the temporary is removed."""
     tmp = temporary_for(path)
     try:
-        write(tmp)
+        with naming(path):
+            write(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -22,7 +22,7 @@ from typing import Any, ClassVar, TextIO
 
 from poutine_label.export.samples import ExportError, Sample, check_roles
 from poutine_label.export.sft import IMAGE_TAG
-from poutine_label.export.tmpfiles import temporary_for, write_atomic
+from poutine_label.export.tmpfiles import naming, temporary_for, write_atomic
 
 Block = dict[str, str]
 
@@ -124,13 +124,15 @@ class FormatWriter(ABC):
     def add(self, sample: Sample) -> None:
         record = self.convert(sample)
         self.check(sample.key, record)
-        self._append(record)
+        with naming(self.path):
+            self._append(record)
         self.count += 1
 
     def finish(self) -> None:
         """Close and read back the temporary file; on failure it is removed."""
         try:
-            self._finish()
+            with naming(self.path):
+                self._finish()
             self.verify(self.tmp)
         except BaseException:
             self.tmp.unlink(missing_ok=True)
