@@ -405,3 +405,20 @@ def test_report_renders_with_placeholders_when_the_dataset_is_unreachable(runner
     assert 'id="missing-images"' in html and html.count('class="placeholder"') == 6
     assert html.count('class="future-dot"') > 6 * 5  # the overlays are drawn on the placeholders
     assert 'data-rule="speed"' in html and "flag rate per rule" in html
+
+
+@pytest.mark.parametrize(
+    "config",
+    [{"dataset": 5, "root": [1, 2]}, "not a mapping", None],
+    ids=["wrong-types", "a-string", "null"],
+)
+def test_report_survives_a_run_record_with_wrong_field_types(runner, store, tmp_path, config):
+    (record,) = (store / "runs").glob("*.json")
+    data = json.loads(record.read_text())
+    record.write_text(json.dumps({**data, "config": config}))
+    result = invoke(runner, "report", "--store", store, "--out", tmp_path / "report", "--format", "json")
+    assert "TypeError" not in result.output and "unexpected" not in result.stderr
+    if result.exit_code == 0:  # the record is read: its frames are shown as placeholders
+        assert json.loads(result.stdout)["images_missing"] == 6 and "has no dataset record" in result.stderr
+    else:  # or the store refuses the record, in one line naming it
+        assert result.exit_code == 3 and record.name in result.stderr

@@ -5,6 +5,7 @@ literally, JSON output stays JSON, and a full disk is one line with a next step.
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
 import shutil
@@ -17,7 +18,7 @@ import pytest
 
 from poutine_label.cli.errors import EXIT_STORE, report_exception
 from poutine_label.cli.main import app
-from poutine_label.cli.output import json_text, safe_text
+from poutine_label.cli.output import SafeConsole, json_text, safe_text, table
 from poutine_label.errors import StoreError
 from poutine_label.pipeline import RunConfig, run
 from poutine_label.store import CaptionStore
@@ -67,6 +68,21 @@ def test_json_text_stays_json_and_always_encodes():
     assert json.loads(text) == data
     assert_no_raw(text.encode("utf-8"))
     assert "\\u202e" in text and "\\udcff" in text and "\\u009b" in text
+
+
+def test_the_consoles_print_every_string_literally():
+    """What the commands print through the console (a message, a rule's title, a table's title,
+    header and cells) never carries a raw control character, markup or an emoji code."""
+    buf = io.StringIO()
+    console = SafeConsole(file=buf, width=400, markup=False, emoji=False, highlight=False)
+    console.print(f"skipped bad input: {ANSWER}")
+    console.print(f"skipped bad input: {ANSWER}", markup=True, emoji=True)  # a caller's flags do not matter
+    console.rule(f"user ({ANSWER})")
+    console.print(table(f"run {ANSWER}", [f"h {ANSWER}"], [[ANSWER], [1.25], [None]]))
+    out = buf.getvalue()
+    assert_no_raw(out.encode())
+    assert out.count("[bold red]loud[/]") == 6 and out.count(":smile:") == 6 and "😄" not in out
+    assert out.count("Clear\\x1b[2J road\\x1b]0;pwned\\x07 ahead\\x00 \\u202eevil") == 6
 
 
 @pytest.fixture
