@@ -289,3 +289,22 @@ def test_disk_full_mid_export_exits_3_in_one_line_and_leaves_no_temporary(
     assert "free space" in hint and "Errno" not in result.stderr
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
     assert not (out / "sft.jsonl").exists()
+
+
+def test_disk_full_writing_a_report_is_one_line_and_leaves_no_temporary(
+    runner, hostile_store, tmp_path, monkeypatch
+):
+    real_write_text = Path.write_text
+
+    def full(self, *args, **kwargs):
+        if self.name.endswith(".tmp"):
+            real_write_text(self, "<html>half")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write_text(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["inspect", "report", "--store", str(hostile_store), "--out", str(out)])
+    assert result.exit_code == 3 and result.stderr.startswith("error (disk full): ")
+    assert len(result.stderr.splitlines()) == 2 and "unexpected" not in result.stderr
+    assert sorted(p.name for p in out.iterdir()) == []
