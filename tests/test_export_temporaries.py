@@ -82,22 +82,30 @@ def test_a_full_disk_mid_image_leaves_no_temporary_and_no_half_image(
     assert len(written) == 2  # the two complete images, not the half one
 
 
-def test_sigterm_mid_write_removes_the_temporaries_and_exits_143(runner, demo_dataset, tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    ("signum", "code"), [(signal.SIGTERM, 143), (signal.SIGHUP, 129)], ids=["TERM", "HUP"]
+)
+def test_sigterm_or_sighup_mid_write_removes_the_temporaries(
+    runner, demo_dataset, tmp_path, monkeypatch, signum, code
+):
     original = FormatWriter.add
 
-    def terminated_on_the_second(self, sample):
+    def signalled_on_the_second(self, sample):
         original(self, sample)
         if self.count == 2:
-            os.kill(os.getpid(), signal.SIGTERM)  # a real signal, handled in the main thread
+            os.kill(os.getpid(), signum)  # a real signal, handled in the main thread
 
-    monkeypatch.setattr(FormatWriter, "add", terminated_on_the_second)
-    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(FormatWriter, "add", signalled_on_the_second)
+    before = signal.getsignal(signum)
     out = tmp_path / "out"
     result = sft(runner, demo_dataset, out)
-    assert result.exit_code == 143, result.output
-    assert "export stopped by SIGTERM" in result.stderr and "Traceback" not in result.output
+    assert result.exit_code == code, result.output
+    assert (
+        f"export stopped by {signal.Signals(signum).name}" in result.stderr
+        and "Traceback" not in result.output
+    )
     assert temporaries(out) == [] and not (out / "sft.jsonl").exists()
-    assert signal.getsignal(signal.SIGTERM) is before  # the handler is the export's only
+    assert signal.getsignal(signum) is before  # the handler is the export's only
 
 
 def _killed_mid_write(path: Path) -> Path:

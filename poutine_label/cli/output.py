@@ -4,9 +4,10 @@ Text from outside (dataset records, model answers, file names, store rows) is sh
 only through :func:`safe_text`, which writes the characters a terminal would act on as escapes
 (``\\x1b``, ``\\u202e``): an answer cannot clear the screen, retitle the window, reorder what is
 shown with bidi overrides, or crash the output with a lone surrogate. Rich never reads markup or
-emoji codes from such text (tables take :class:`~rich.text.Text` cells, the consoles have markup,
-emoji and highlighting off). JSON output stays JSON: :func:`json_text` writes the same characters
-as ``\\uXXXX`` escapes, so it parses to the same values.
+emoji codes from such text: :func:`table` builds :class:`~rich.text.Text` cells, and the consoles
+(:class:`SafeConsole`) render every string they are given that way, whoever prints it. JSON
+output stays JSON: :func:`json_text` writes the same characters as ``\\uXXXX`` escapes, so it
+parses to the same values.
 """
 
 from __future__ import annotations
