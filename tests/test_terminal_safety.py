@@ -158,14 +158,13 @@ def test_inspect_json_keeps_the_values_and_no_raw_byte(runner, hostile_store, na
     assert result.exit_code == 0, result.output
     assert_no_raw(result.stdout_bytes, result.stderr_bytes)
     data = json.loads(result.stdout)
-    assert (
-        ANSWER
-        in {  # the value is kept exactly
-            "show": lambda: data["captions"][0]["explanation"],
-            "sample": lambda: data[0]["explanation"],
-            "sql-failures": lambda: data[0]["raw_text"],
-        }[name]()
-    )
+    if name == "show":
+        value = data["captions"][0]["explanation"]
+    elif name == "sample":
+        value = data[0]["explanation"]
+    else:
+        value = data[0]["raw_text"]
+    assert value == ANSWER  # the value is kept exactly
 
 
 def test_a_real_process_writes_escaped_paths_and_never_crashes_on_a_surrogate(hostile_store, tmp_path):

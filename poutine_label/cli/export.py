@@ -25,7 +25,7 @@ from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name))
 
 
 class Terminated(SystemExit):
