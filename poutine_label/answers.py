@@ -8,23 +8,37 @@ Engines only return raw text and counts. Here each answer is
 3. validated with ``jsonschema`` against the published ``schemas/annotation.schema.json``;
 4. validated with the Pydantic :class:`~poutine_label.schemas.Annotation` model.
 
+Before that, every field of the engine's :class:`~poutine_label.plugins.GenerationResult` is
+treated as untrusted (``read_result``): text that is not a string, a ``finish_reason`` that is not
+a short string, or a response the engine could not read (``malformed``) is a ``bad_response``
+failure; token counts that are not integers in ``[0, 2**31 - 1]`` and latencies that are not
+finite non-negative numbers are left out (``None``), so a report only ever adds validated counts.
+The JSON parse (``poutine_label.untrusted.strict_json``) refuses duplicate keys (a ``schema``
+failure: the last value would win silently) and nesting too deep to parse (``invalid_json``, never
+a ``RecursionError``); an answer that is not valid Unicode (a lone surrogate) is ``invalid_json``,
+and a validated answer whose text holds control characters (NUL, ANSI escapes) is a ``model``
+failure: such text is never a caption.
+
 A request that fails is sent again, up to ``RetryPolicy.max_attempts`` in all, with the sampling
 temperature raised by ``temperature_step`` per attempt (a greedy retry would repeat itself) and a
 new seed. What still fails is returned as a failure with its raw text, reason and attempt count; it
-is never stored as a caption.
+is never stored as a caption (the row builders cap and escape that raw text for storage).
 """
 
 from __future__ import annotations
 
-import json
+import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from numbers import Integral, Real
 from typing import Any
 
 import jsonschema
 import pydantic
 
+from poutine_label.columns import INT32_MAX
 from poutine_label.plugins import Engine, GenerationRequest, GenerationResult, SamplingParams
 from poutine_label.schemas import Annotation, published_schema
 from poutine_label.store.tables import (
@@ -33,8 +47,15 @@ from poutine_label.store.tables import (
     REASON_JSON,
     REASON_LENGTH,
     REASON_MODEL,
+    REASON_RESPONSE,
     REASON_SCHEMA,
 )
+from poutine_label.untrusted import UntrustedJSON, bounded_repr, strict_json, type_name
+
+# A finish reason is a short word ("stop", "length", "tool_calls", a server's own); longer is not one.
+MAX_FINISH_REASON_CHARS = 64
+# Control characters have no place in a caption's prose (tab and newline aside).
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
 
 
 @dataclass(frozen=True)
@@ -82,8 +103,29 @@ def _validator(filename: str) -> jsonschema.protocols.Validator:
     return cls(schema)
 
 
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not valid JSON")
+def _lone_surrogate(text: str) -> str | None:
+    """Where ``text`` is not valid Unicode (a lone surrogate), or None."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        return f"U+{ord(text[exc.start]):04X} at character {exc.start}"
+    return None
+
+
+def _strings(obj: Any) -> list[str]:
+    """Every string of a JSON value (keys too), without recursion."""
+    found: list[str] = []
+    stack = [obj]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            found.append(item)
+        elif isinstance(item, dict):
+            found.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return found
 
 
 def validate_answer(
@@ -92,13 +134,25 @@ def validate_answer(
     """Check one raw answer; see the module docstring for the order of the checks."""
     if finish_reason == "length":
         return Verdict(None, REASON_LENGTH, "the engine stopped at max_tokens; the answer is truncated")
+    if text is not None and not isinstance(text, str):
+        return Verdict(None, REASON_RESPONSE, f"the answer is a {type_name(text)}, not text")
     if text is None or not text.strip():
         return Verdict(None, REASON_EMPTY, "the engine returned no text")
+    where = _lone_surrogate(text)
+    if where is not None:
+        return Verdict(None, REASON_JSON, f"the answer is not valid Unicode: a lone surrogate {where}")
     try:
-        obj = json.loads(text, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, ValueError) as exc:
-        return Verdict(None, REASON_JSON, str(exc))
-    errors = sorted(_validator(schema_file).iter_errors(obj), key=lambda e: list(e.absolute_path))
+        obj = strict_json(text)
+    except UntrustedJSON as exc:
+        return Verdict(None, REASON_SCHEMA if exc.kind == "duplicate_key" else REASON_JSON, str(exc))
+    for string in _strings(obj):
+        where = _lone_surrogate(string)
+        if where is not None:  # an escaped lone surrogate ("\\ud800") decodes to one
+            return Verdict(None, REASON_JSON, f"a JSON string is not valid Unicode: a lone surrogate {where}")
+    try:
+        errors = sorted(_validator(schema_file).iter_errors(obj), key=lambda e: list(e.absolute_path))
+    except RecursionError:
+        return Verdict(None, REASON_SCHEMA, "the answer is nested too deeply to validate")
     if errors:
         first = errors[0]
         where = "/".join(str(p) for p in first.absolute_path) or "<root>"
@@ -110,8 +164,76 @@ def validate_answer(
     try:
         annotation = Annotation.model_validate(obj)
     except pydantic.ValidationError as exc:
-        return Verdict(None, REASON_MODEL, str(exc.errors()[0]))
+        return Verdict(None, REASON_MODEL, _first_error(exc))
+    for string in _strings(annotation.model_dump(mode="json")):
+        control = _CONTROL.search(string)
+        if control is not None:
+            return Verdict(
+                None,
+                REASON_MODEL,
+                f"the answer's text holds the control character U+{ord(control.group()):04X} "
+                f"at character {control.start()}",
+            )
     return Verdict(annotation)
+
+
+def _first_error(exc: pydantic.ValidationError) -> str:
+    """The first error of a validation, without the offending input (which may be huge)."""
+    first = exc.errors(include_url=False, include_input=False)[0]
+    where = ".".join(str(p) for p in first["loc"]) or "<root>"
+    return f"{where}: {first['msg']}"
+
+
+@dataclass(frozen=True)
+class ReadResult:
+    """The fields of an engine's result that passed their checks (``read_result``)."""
+
+    text: str | None
+    finish_reason: str | None
+    prompt_tokens: int | None
+    completion_tokens: int | None
+    latency_s: float | None
+
+
+def _token_count(value: Any) -> int | None:
+    if isinstance(value, Integral) and not isinstance(value, bool) and 0 <= int(value) <= INT32_MAX:
+        return int(value)
+    return None
+
+
+def _latency(value: Any) -> float | None:
+    if isinstance(value, Real) and not isinstance(value, bool):
+        seconds = float(value)
+        if math.isfinite(seconds) and seconds >= 0:
+            return seconds
+    return None
+
+
+def read_result(result: GenerationResult) -> tuple[ReadResult, Verdict | None]:
+    """``result``'s fields as checked values, and the verdict when the result itself is a failure
+    (an engine error, a response the engine could not read, a field of the wrong type)."""
+    text, finish = result.text, result.finish_reason
+    raw = text if text is None or isinstance(text, str) else bounded_repr(text)
+    finish_ok = finish is None or (isinstance(finish, str) and len(finish) <= MAX_FINISH_REASON_CHARS)
+    read = ReadResult(
+        text=raw,
+        finish_reason=finish if finish_ok else None,
+        prompt_tokens=_token_count(result.prompt_tokens),
+        completion_tokens=_token_count(result.completion_tokens),
+        latency_s=_latency(result.latency_s),
+    )
+    if result.error is not None:
+        error = result.error if isinstance(result.error, str) else bounded_repr(result.error)
+        return read, Verdict(None, REASON_ENGINE, error)
+    if result.malformed is not None:
+        why = result.malformed if isinstance(result.malformed, str) else bounded_repr(result.malformed)
+        return read, Verdict(None, REASON_RESPONSE, why)
+    if text is not None and not isinstance(text, str):
+        return read, Verdict(None, REASON_RESPONSE, f"the engine's text is a {type_name(text)}, not a string")
+    if not finish_ok:
+        what = f"{len(finish)} characters long" if isinstance(finish, str) else f"a {type_name(finish)}"
+        return read, Verdict(None, REASON_RESPONSE, f"the finish_reason is {what}, not a short string")
+    return read, None
 
 
 @dataclass
@@ -174,10 +296,8 @@ class AnswerTracker:
         if tracked is None:
             raise RuntimeError(f"a result for request {rid!r}, which is not in flight")
         original, attempt = tracked.request, tracked.attempt
-        if result.error is not None:
-            verdict = Verdict(None, REASON_ENGINE, result.error)
-        else:
-            verdict = validate_answer(result.text, result.finish_reason)
+        read, verdict_of_result = read_result(result)
+        verdict = verdict_of_result or validate_answer(read.text, read.finish_reason)
         if self.on_attempt is not None:
             self.on_attempt(result, verdict)
         if not verdict.ok:
@@ -190,12 +310,12 @@ class AnswerTracker:
         answer = Answer(
             request_id=rid,
             annotation=verdict.annotation,
-            raw_text=result.text,
+            raw_text=read.text,
             attempts=attempt,
-            finish_reason=result.finish_reason,
-            prompt_tokens=result.prompt_tokens,
-            completion_tokens=result.completion_tokens,
-            latency_s=result.latency_s,
+            finish_reason=read.finish_reason,
+            prompt_tokens=read.prompt_tokens,
+            completion_tokens=read.completion_tokens,
+            latency_s=read.latency_s,
             reason=verdict.reason,
             detail=verdict.detail,
             sampling=self.policy.sampling_for(original.sampling, attempt),

@@ -1,4 +1,5 @@
-"""Loopback HTTP helpers for the openai engine's tests: a real server and a fault-injecting proxy."""
+"""Loopback HTTP helpers for the openai engine's tests: a real server, a fault-injecting proxy and a
+scripted server that answers each request with a response of the test's choosing (hostile ones too)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,6 +191,104 @@ class FaultyProxy:
 
     def close(self) -> None:
         async def shutdown() -> None:  # end the handlers still at work (a trickle the client left)
+            self._server.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(timeout=5)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5)
+
+
+@dataclass
+class Reply:
+    """One scripted HTTP response. ``chunked``: sent in chunks without a length, as a streaming
+    server would; ``declared_length``: the content-length header said (the body sent is ``body``,
+    then the connection is closed); ``encoding``: a content-encoding header (the body as given)."""
+
+    body: bytes
+    status: int = 200
+    content_type: str | None = "application/json"
+    chunked: bool = False
+    declared_length: int | None = None
+    encoding: str | None = None
+
+
+class ScriptedServer:
+    """An HTTP/1.1 server on loopback whose ``script(n, request_body)`` gives the ``n``-th reply."""
+
+    def __init__(self, script: Callable[[int, bytes], Reply]) -> None:
+        self.script = script
+        self.requests = 0
+        self.bytes_sent = 0
+        self.port = free_port()
+        self._loop = asyncio.new_event_loop()
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._serve, args=(ready,), daemon=True)
+        self._thread.start()
+        ready.wait(10)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def _serve(self, ready: threading.Event) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._server = self._loop.run_until_complete(
+            asyncio.start_server(self._handle, "127.0.0.1", self.port)
+        )
+        ready.set()
+        self._loop.run_forever()
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                headers = {
+                    k.strip().lower(): v.strip()
+                    for k, v in (
+                        ln.split(":", 1) for ln in head.decode("latin-1").split("\r\n")[1:] if ":" in ln
+                    )
+                }
+                body = await reader.readexactly(int(headers.get("content-length", "0")))
+                n = self.requests
+                self.requests += 1
+                reply = self.script(n, body)
+                if not await self._send(writer, reply):
+                    return
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        finally:
+            with contextlib.suppress(Exception):
+                writer.close()
+
+    async def _send(self, writer: asyncio.StreamWriter, reply: Reply) -> bool:
+        """Send ``reply``; False when the connection is to be closed after it."""
+        head = [f"HTTP/1.1 {reply.status} X"]
+        if reply.content_type is not None:
+            head.append(f"content-type: {reply.content_type}")
+        if reply.encoding is not None:
+            head.append(f"content-encoding: {reply.encoding}")
+        if reply.chunked:
+            head.append("transfer-encoding: chunked")
+        else:
+            head.append(f"content-length: {reply.declared_length or len(reply.body)}")
+        writer.write(("\r\n".join(head) + "\r\n\r\n").encode())
+        step = 64 * 1024
+        for i in range(0, len(reply.body), step):
+            piece = reply.body[i : i + step]
+            writer.write(f"{len(piece):x}\r\n".encode() + piece + b"\r\n" if reply.chunked else piece)
+            await writer.drain()  # a client that stopped reading ends this with ConnectionError
+            self.bytes_sent += len(piece)
+        if reply.chunked:
+            writer.write(b"0\r\n\r\n")
+        await writer.drain()
+        return reply.declared_length is None
+
+    def close(self) -> None:
+        async def shutdown() -> None:
             self._server.close()
             tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
             for task in tasks:

@@ -160,7 +160,9 @@ def test_dropped_connections_and_5xx_are_retried(server, tiny_model_dir):
     assert eng.stats["retries"] == 3 and proxy.requests == 5
 
 
-def test_an_endpoint_that_answers_garbage_becomes_an_engine_error_after_retries(tiny_model_dir):
+def test_an_endpoint_that_answers_garbage_gives_a_bad_response_failure_with_its_raw_text(tiny_model_dir):
+    # a server that answered is not a dead one: no transport retry, the policy asks again, then a
+    # final failure that keeps the body (tests/test_hostile_answers.py has the whole corpus)
     proxy = FaultyProxy(None, always="garbage")
     eng = engine(tiny_model_dir, proxy.url, max_retries=2)
     try:
@@ -168,8 +170,11 @@ def test_an_endpoint_that_answers_garbage_becomes_an_engine_error_after_retries(
     finally:
         eng.close()
         proxy.close()
-    assert answers[0].reason == "engine_error" and "not a chat completion" in answers[0].detail
-    assert proxy.requests == 2 * 3  # 2 policy attempts x (1 try + 2 retries)
+    assert answers[0].reason == "bad_response" and "not strict JSON" in answers[0].detail
+    assert (
+        answers[0].raw_text == "<html>upstream says hi</html>" and answers[0].history == ["bad_response"] * 2
+    )
+    assert proxy.requests == 2 and eng.stats == {"requests": 2, "retries": 0, "errors": 0, "malformed": 2}
 
 
 def test_client_errors_are_not_retried(tiny_model_dir):

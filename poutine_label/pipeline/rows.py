@@ -1,5 +1,11 @@
 """Builders of store rows from frames, prepared prompts, jobs and answers (the schemas are the
-store's, ``store/tables.py``: the store itself knows rows and tables only)."""
+store's, ``store/tables.py``: the store itself knows rows and tables only).
+
+A failure keeps the answer's raw text as received, but stored: at most ``RAW_TEXT_LIMIT``
+characters (64 KiB; the full size is noted in ``detail``), with what a UTF-8 column cannot hold
+(lone surrogates, NUL) escaped (``poutine_label.untrusted.storable_text``), so no failure row is
+ever refused by the writer for its text. A caption's text passed the answer policy, which refuses
+answers that are not valid Unicode."""
 
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ from poutine_label.answers import Answer
 from poutine_label.frames import Frame, ReaderIssue, xy_list
 from poutine_label.prompts import PreparedPrompt
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
+from poutine_label.untrusted import DETAIL_LIMIT, capped_text, storable_text
 
 if TYPE_CHECKING:
     from poutine_label.pipeline.jobs import Job
@@ -86,7 +93,7 @@ def input_columns(prepared: PreparedPrompt) -> dict[str, Any]:
 def usage_columns(job: Job, answer: Answer) -> dict[str, Any]:
     return {
         "attempts": answer.attempts,
-        "finish_reason": answer.finish_reason,
+        "finish_reason": None if answer.finish_reason is None else storable_text(answer.finish_reason),
         "prompt_tokens": answer.prompt_tokens,
         "completion_tokens": answer.completion_tokens,
         "image_tokens": job.image_tokens,
@@ -117,12 +124,14 @@ def caption_row(job: Job, answer: Answer, prov: Provenance) -> dict[str, Any]:
 
 
 def failure_row(job: Job, answer: Answer, prov: Provenance) -> dict[str, Any]:
+    raw, note = (None, "") if answer.raw_text is None else capped_text(answer.raw_text)
+    detail, _ = capped_text(answer.detail, DETAIL_LIMIT)
     return {
         "caption_id": job.caption_id,
         **job.key,
         "reason": answer.reason,
-        "detail": answer.detail,
-        "raw_text": answer.raw_text,
+        "detail": storable_text(f"{detail} {note}" if note else detail),
+        "raw_text": None if raw is None else storable_text(raw),
         "history": answer.history,
         **prov.row(job.template),
         **usage_columns(job, answer),

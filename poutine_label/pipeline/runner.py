@@ -281,7 +281,8 @@ class CaptionRun:
         )
 
     def _write_answer(self, job: Job, answer: Answer, writer: StoreWriter) -> None:
-        """One final answer, written the moment it arrives: a caption and its checks, or a failure."""
+        """One final answer, written the moment it arrives: a caption and its checks, or a failure.
+        The token counts added up are the answer policy's validated ones (None: not counted)."""
         self.report.prompt_tokens += answer.prompt_tokens or 0
         self.report.completion_tokens += answer.completion_tokens or 0
         self.report.image_tokens += job.image_tokens
@@ -303,12 +304,16 @@ class CaptionRun:
         self._notify()
 
     def _count_rejected(self, writer: StoreWriter) -> None:
-        """Rows the writer could not store: a rejected caption was stored as a failure instead."""
+        """Rows the writer could not store, so that the counts stay those of the rows written: a
+        rejected caption was stored as a failure instead; a rejected failure is not in the table
+        (``rejected`` and ``not_stored`` name it)."""
         for rejected in writer.take_rejected():
             self.report.rejected += 1
             if rejected.table == "captions":
                 self.report.captions -= 1
                 self.report.failures += 1
+            elif rejected.table == "failures":
+                self.report.failures -= 1
             self.report.not_stored.append(str(rejected))
 
     def _notify(self) -> None:

@@ -207,7 +207,15 @@ class GenerationRequest:
 
 @dataclass
 class GenerationResult:
-    """What an engine returns for one request: raw text and counts. Engines never validate."""
+    """What an engine returns for one request: raw text and counts. Engines never validate the
+    answer; the core's answer policy (``poutine_label.answers``) trusts none of these fields and
+    checks each (a value of the wrong type or out of range is a failure or left out, never a crash).
+
+    ``error``: nothing was answered (a transport or engine failure): a failed attempt that a later
+    run asks again. ``malformed``: the engine got a response it could not read (a body that is not
+    a completion, a field of the wrong type, a body over the size cap): why, with ``text`` holding
+    the response as received (an answer, kept as a failure with its raw text once retries are spent).
+    """
 
     request_id: str
     text: str | None
@@ -216,6 +224,7 @@ class GenerationResult:
     completion_tokens: int | None = None
     latency_s: float | None = None
     error: str | None = None  # transport/engine error for this request (retried by the answer policy)
+    malformed: str | None = None  # why the response could not be read (``text``: the raw response)
 
 
 @dataclass

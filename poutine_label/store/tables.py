@@ -129,6 +129,7 @@ REASON_MODEL = "model"
 REASON_ENGINE = "engine_error"
 REASON_EMPTY = "empty"
 REASON_STORE_WRITE = "store_write"
+REASON_RESPONSE = "bad_response"  # the engine's response was not a readable completion
 FAILURE_REASONS = (
     REASON_LENGTH,
     REASON_JSON,
@@ -137,6 +138,7 @@ FAILURE_REASONS = (
     REASON_ENGINE,
     REASON_EMPTY,
     REASON_STORE_WRITE,
+    REASON_RESPONSE,
 )
 
 SCHEMAS: dict[str, pa.Schema] = {

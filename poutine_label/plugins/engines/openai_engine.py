@@ -10,10 +10,23 @@ takes the best free slot: one whose last try did not fail, on the least loaded e
 replica takes more work and a dead one takes none: a slot whose try failed rests (``backoff_s``,
 doubled per consecutive failure of that slot, capped at 30 s, with jitter) before it takes another
 request, while the request is tried again at once on whichever slot frees. Transport failures
-(connection errors, timeouts, HTTP 408/409/429/5xx, a body that is not a chat completion) are
-retried so, on any endpoint, up to ``max_retries`` times; then the request comes back with an
-error, which the core's answer policy counts as a failed attempt (the frame is asked again, then
-stored as a failure). A client error (another HTTP 4xx) is that request's error at once.
+(connection errors, timeouts, HTTP 408/409/429/5xx) are retried so, on any endpoint, up to
+``max_retries`` times; then the request comes back with an error, which the core's answer policy
+counts as a failed attempt (the frame is asked again, then stored as a failure that a later run
+asks again). A client error (another HTTP 4xx) is that request's error at once.
+
+A response is data until it is validated. Its body is streamed and read up to
+``max_response_bytes`` (4 MiB; a larger body, declared or sent, is not buffered: the read stops),
+must be UTF-8 JSON under a JSON content type, is parsed strictly (no duplicate keys, no NaN, no
+nesting too deep to parse: ``poutine_label.untrusted.strict_json``) and then through a strict
+model of a chat completion (:class:`ChatCompletion`: each choice's ``message.content`` a string or
+null, ``finish_reason`` a string of at most 64 characters or null, ``usage`` token counts integers
+in ``[0, 2**31 - 1]``; no other type passes, no coercion). A response that fails any of this is
+not retried by the engine: it comes back at once as the result's ``malformed`` reason, with the
+body as received as its text; the answer policy asks again and, when the attempts are spent,
+stores a ``bad_response`` failure with that raw text (a server that answered is not a dead one:
+such answers never stop the run). The slot that got it rests as after a transport failure, so a
+misbehaving replica takes less work.
 
 The run keeps :meth:`OpenAIEngine.default_in_flight` requests in flight unless told otherwise:
 twice the slots, so that a request stands encoded and ready for each slot that frees.
@@ -32,7 +45,7 @@ Options (:class:`OpenAIOptions`, converted by the core): ``endpoints`` (base URL
 ``/v1``; ``run --endpoint URL`` adds one), ``concurrency`` slots per endpoint (8), ``timeout_s``
 (600), ``max_retries`` (4), ``backoff_s`` (1.0: a slot's rest after a failed try, doubled per
 consecutive failure, capped at 30 s), ``api_key_env``, ``served_model`` (default: ``--model``),
-``structured`` (true), ``image_format`` (``jpeg`` or ``png``).
+``structured`` (true), ``image_format`` (``jpeg`` or ``png``), ``max_response_bytes`` (4 MiB).
 
 ``timeout_s`` is the deadline for one request (one try), from connect to the last byte of the
 answer: httpx's own timeouts restart with every read, so a server that trickles its answer a byte
@@ -50,21 +63,26 @@ import os
 import random
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import AsyncGenerator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, cast
 from urllib.parse import urlsplit, urlunsplit
 
 import httpx
-from pydantic import BeforeValidator, Field, field_validator
+import pydantic
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
+from poutine_label.columns import Count
 from poutine_label.errors import EngineError
 from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
 from poutine_label.plugins.engines.common import package_version
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
+from poutine_label.untrusted import RAW_TEXT_LIMIT, UntrustedJSON, strict_json
 
 RETRY_STATUS = {408, 409, 425, 429, 500, 502, 503, 504}
 MAX_BACKOFF_S = 30.0
+DEFAULT_MAX_RESPONSE_BYTES = 4 * 1024 * 1024
+ERROR_BODY_BYTES = 300  # what of an HTTP error's body its message quotes
 
 
 class _Transient(Exception):
@@ -95,6 +113,11 @@ class OpenAIOptions(PluginOptions):
     structured: bool = Field(True, description="ask for the JSON schema as response_format")
     image_format: Annotated[Literal["jpeg", "png"], BeforeValidator(lower)] = Field(
         "jpeg", description="how images travel (base64 data URIs)"
+    )
+    max_response_bytes: int = Field(
+        DEFAULT_MAX_RESPONSE_BYTES,
+        ge=1024,
+        description="the most of a response body that is read; a larger one is a bad_response",
     )
 
     @field_validator("endpoints", mode="after")
@@ -158,6 +181,93 @@ def to_openai_messages(
                 parts.append(p)
         out.append({"role": msg["role"], "content": parts})
     return out
+
+
+# --------------------------------------------------------------------------------------- response
+class _Strict(BaseModel):
+    # strict: no coercion ("12" is not 12, 1.0 is not 1); the fields a server adds are ignored
+    model_config = ConfigDict(strict=True, extra="ignore", frozen=True)
+
+
+class ChatMessage(_Strict):
+    content: str | None = None
+
+
+class ChatChoice(_Strict):
+    message: ChatMessage
+    finish_reason: Annotated[str, Field(max_length=64)] | None = None
+
+
+class ChatUsage(_Strict):
+    prompt_tokens: Count | None = None
+    completion_tokens: Count | None = None
+
+
+class ChatCompletion(_Strict):
+    """What the engine reads of a chat completion; a body that does not fit is a ``malformed`` result."""
+
+    choices: list[ChatChoice] = Field(min_length=1)
+    usage: ChatUsage | None = None
+
+
+@dataclass(frozen=True)
+class _Reply:
+    """A response read: its completion, or why it is not one (with the body as received)."""
+
+    completion: ChatCompletion | None
+    raw: str
+    malformed: str | None
+    latency_s: float
+
+
+def _json_media_type(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or media.endswith("+json")
+
+
+async def _read_capped(response: httpx.Response, cap: int, keep: int = RAW_TEXT_LIMIT) -> tuple[bytes, bool]:
+    """The body (transfer and content encodings decoded: a compressed bomb counts at its decoded
+    size), read up to ``cap`` bytes; ``(body, False)``, or ``(its first keep bytes, True)`` when
+    it is larger (the rest is never read; a body declared larger is read no further than ``keep``)."""
+    keep = min(keep, cap)
+    declared = response.headers.get("content-length", "")
+    read_up_to = keep if declared.isdigit() and int(declared) > cap else cap
+    body = bytearray()
+    # an async generator, closed here when the read stops early (else its task is left pending)
+    stream = cast(AsyncGenerator[bytes, None], response.aiter_bytes())
+    async with contextlib.aclosing(stream) as chunks:
+        async for chunk in chunks:
+            body += chunk
+            if len(body) > read_up_to:
+                return bytes(body[:keep]), True
+    return bytes(body), False
+
+
+def read_completion(body: bytes, content_type: str | None) -> tuple[ChatCompletion | None, str | None]:
+    """``(completion, None)``, or ``(None, why)`` for a body that is not a strict chat completion."""
+    if not body.strip():
+        return None, "the response body is empty"
+    # no content-type: the body decides
+    if content_type is not None and not _json_media_type(content_type):
+        return None, f"the response's content-type {content_type[:80]!r} is not JSON"
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return None, f"the response body is not UTF-8 ({exc.reason} at byte {exc.start})"
+    try:
+        data = strict_json(text)
+    except UntrustedJSON as exc:
+        return None, f"the response body is not strict JSON: {str(exc)[:200]}"
+    try:
+        return ChatCompletion.model_validate(data), None
+    except pydantic.ValidationError as exc:
+        errors = exc.errors(include_url=False, include_input=False)
+        first = errors[0]
+        where = ".".join(str(p) for p in first["loc"]) or "<root>"
+        more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+        return None, f"the response is not a chat completion: {where}: {first['msg']}{more}"
+    except RecursionError:
+        return None, "the response is not a chat completion: nested too deeply to validate"
 
 
 # ------------------------------------------------------------------------------------------ slots
@@ -277,7 +387,7 @@ class OpenAIEngine(AsyncEngine, Engine):
         self._headers = {"Authorization": f"Bearer {key}"} if key else {}
         self._endpoints: list[_Endpoint] = []
         self._pool: _SlotPool | None = None  # made on the engine's loop (astart)
-        self.stats = {"requests": 0, "retries": 0, "errors": 0}
+        self.stats = {"requests": 0, "retries": 0, "errors": 0, "malformed": 0}
 
     def default_in_flight(self) -> int:
         """Twice the slots (endpoints x ``concurrency``): one request answering in each slot and one
@@ -318,7 +428,7 @@ class OpenAIEngine(AsyncEngine, Engine):
         while True:
             tries += 1
             try:
-                data, latency = await self._try(body)
+                reply = await self._try(body)
             except _Transient as exc:
                 if tries > self.options.max_retries:
                     return self._failed(request, f"{exc} (after {tries} tries)")
@@ -327,17 +437,17 @@ class OpenAIEngine(AsyncEngine, Engine):
             except EngineError as exc:  # a client error: the same request would fail again
                 return self._failed(request, str(exc))
             self.stats["requests"] += 1
-            return self._result(request, data, latency)
+            return self._result(request, reply)
 
-    async def _try(self, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    async def _try(self, body: dict[str, Any]) -> _Reply:
         """One try on the best free slot, given back however the try ends (cancelled too)."""
         assert self._pool is not None, "astart runs before any request"
         slot = await self._pool.acquire()
         healthy: bool | None = None  # a client error or a cancellation says nothing of the endpoint
         try:
-            answer = await self._post(slot.endpoint, body)
-            healthy = True
-            return answer
+            reply = await self._post(slot.endpoint, body)
+            healthy = reply.malformed is None  # a replica that answers garbage rests too
+            return reply
         except _Transient:
             healthy = False
             raise
@@ -366,45 +476,59 @@ class OpenAIEngine(AsyncEngine, Engine):
             }
         return body
 
-    async def _post(self, endpoint: _Endpoint, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
-        """One try: the completion and its latency; the whole exchange within ``timeout_s``."""
+    async def _post(self, endpoint: _Endpoint, body: dict[str, Any]) -> _Reply:
+        """One try: the response read (at most ``max_response_bytes``) and checked, and its latency;
+        the whole exchange within ``timeout_s``."""
         t0 = time.perf_counter()
         timeout_s = self.options.timeout_s
+        cap = self.options.max_response_bytes
         where = redact(endpoint.url)
         try:
             async with asyncio.timeout(timeout_s):  # not reset by each byte, as httpx's are
-                response = await endpoint.client.post("/chat/completions", json=body)
+                async with endpoint.client.stream("POST", "/chat/completions", json=body) as response:
+                    status = response.status_code
+                    if status in RETRY_STATUS:
+                        raise _Transient(f"{where}: HTTP {status}")
+                    if status >= 400:
+                        quoted, _ = await _read_capped(response, ERROR_BODY_BYTES, ERROR_BODY_BYTES)
+                        text = quoted.decode("utf-8", "backslashreplace")
+                        raise EngineError(f"{where}: HTTP {status}: {text}")
+                    raw, over = await _read_capped(response, cap)
+                    content_type = response.headers.get("content-type")
         except TimeoutError:
             raise _Transient(
                 f"{where}: Timeout: no complete answer within timeout_s={timeout_s:g} s"
             ) from None
-        except (httpx.TransportError, httpx.TimeoutException) as exc:
+        except httpx.DecodingError as exc:  # a body whose content-encoding does not decode
+            raw, over, content_type = b"", False, None
+            malformed: str | None = f"the response body does not decode: {exc}"
+        except (httpx.RequestError, httpx.TimeoutException) as exc:
             raise _Transient(f"{where}: {type(exc).__name__}: {exc}") from None
-        latency = time.perf_counter() - t0
-        if response.status_code in RETRY_STATUS:
-            raise _Transient(f"{where}: HTTP {response.status_code}")
-        if response.status_code >= 400:
-            raise EngineError(f"{where}: HTTP {response.status_code}: {response.text[:300]}")
-        try:
-            data = response.json()
-            choice = data["choices"][0]
-            _ = choice["message"]
-        except (ValueError, KeyError, IndexError, TypeError):
-            raise _Transient(
-                f"{where}: the response is not a chat completion: {response.text[:120]!r}"
-            ) from None
-        return data, latency
+        else:
+            if over:
+                malformed = f"the response body is over max_response_bytes={cap} (the rest was not read)"
+            else:
+                completion, malformed = read_completion(raw, content_type)
+                if completion is not None:
+                    return _Reply(completion, "", None, time.perf_counter() - t0)
+        text = raw.decode("utf-8", "backslashreplace")
+        return _Reply(None, text, f"{where}: {malformed}", time.perf_counter() - t0)
 
-    def _result(self, request: GenerationRequest, data: dict[str, Any], latency: float) -> GenerationResult:
-        choice = data["choices"][0]
-        usage = data.get("usage") or {}
+    def _result(self, request: GenerationRequest, reply: _Reply) -> GenerationResult:
+        if reply.completion is None:
+            self.stats["malformed"] += 1
+            return GenerationResult(
+                request.request_id, reply.raw, latency_s=reply.latency_s, malformed=reply.malformed
+            )
+        choice = reply.completion.choices[0]
+        usage = reply.completion.usage or ChatUsage()
         return GenerationResult(
             request_id=request.request_id,
-            text=choice["message"].get("content"),
-            finish_reason=choice.get("finish_reason"),
-            prompt_tokens=usage.get("prompt_tokens"),
-            completion_tokens=usage.get("completion_tokens"),
-            latency_s=latency,
+            text=choice.message.content,
+            finish_reason=choice.finish_reason,
+            prompt_tokens=usage.prompt_tokens,
+            completion_tokens=usage.completion_tokens,
+            latency_s=reply.latency_s,
         )
 
     # ------------------------------------------------------------------ provenance
