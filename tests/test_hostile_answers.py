@@ -373,8 +373,9 @@ def test_a_run_against_a_hostile_server_ends_with_one_caption_or_failure_per_fra
     assert server.requests == requests_first
     assert table_rows(store, "SELECT count(*) FROM captions")[0][0] == captions
     assert table_rows(store, "SELECT count(*) FROM failures")[0][0] == failures
-    # 16 requests in flight, bodies of 20 MB and more: bounded by max_response_bytes, not by the bodies
-    assert peak_kib < 1536 * 1024, f"peak RSS {peak_kib} KiB"
+    # 16 requests in flight, bodies of 20 MB and more: bounded by max_response_bytes, not by the
+    # bodies (about 300-370 MiB measured; a run that buffered whole 20 MB bodies took 1.4 GiB)
+    assert peak_kib < 1024 * 1024, f"peak RSS {peak_kib} KiB"
 
 
 # ------------------------------------------------------------------ any engine's result, at random
