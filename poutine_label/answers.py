@@ -224,10 +224,12 @@ def read_result(result: GenerationResult) -> tuple[ReadResult, Verdict | None]:
     )
     if result.error is not None:
         error = result.error if isinstance(result.error, str) else bounded_repr(result.error)
-        return read, Verdict(None, REASON_ENGINE, error)
+        return read, Verdict(None, REASON_ENGINE, error or "the engine failed (it gave no reason)")
     if result.malformed is not None:
         why = result.malformed if isinstance(result.malformed, str) else bounded_repr(result.malformed)
-        return read, Verdict(None, REASON_RESPONSE, why)
+        return read, Verdict(
+            None, REASON_RESPONSE, why or "the engine could not read the response (no reason given)"
+        )
     if text is not None and not isinstance(text, str):
         return read, Verdict(None, REASON_RESPONSE, f"the engine's text is a {type_name(text)}, not a string")
     if not finish_ok:

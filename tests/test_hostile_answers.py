@@ -213,8 +213,8 @@ def test_each_hostile_response_is_a_named_failure_never_an_exception(by_case):
         assert final.reason == hostile_corpus()[name][1], (name, final.reason, final.detail)
         assert final.detail, name
         assert final.prompt_tokens in (None, 100) and final.completion_tokens in (None, 40), name
-    # no body was buffered whole: at most max_response_bytes of each (4 MiB) was read
-    assert eng.stats["malformed"] == sum(
+    # each response the engine could not read is counted as such (and none as a transport error)
+    assert eng.stats["errors"] == 0 and eng.stats["malformed"] == sum(
         1 for _, reason in hostile_corpus().values() if reason == "bad_response"
     )
 
@@ -324,6 +324,7 @@ def test_a_run_against_a_hostile_server_ends_with_one_caption_or_failure_per_fra
     try:
         first, peak_kib = run_measured(args, tmp_path / "rss-1")
         requests_first = server.requests
+        [record_one] = (store / "runs").glob("*.json")
         second, _ = run_measured(args, tmp_path / "rss-2")
     finally:
         server.close()
@@ -333,8 +334,8 @@ def test_a_run_against_a_hostile_server_ends_with_one_caption_or_failure_per_fra
     assert first.returncode == 0, first.stderr[-3000:]
     assert second.returncode == 0, second.stderr[-3000:]
 
-    records = sorted((store / "runs").glob("*.json"), key=lambda p: json.loads(p.read_text())["started_at"])
-    one, two = (json.loads(p.read_text()) for p in records)
+    [record_two] = set((store / "runs").glob("*.json")) - {record_one}
+    one, two = json.loads(record_one.read_text()), json.loads(record_two.read_text())
     assert one["status"] == "completed" and two["status"] == "completed"
     # exactly one caption or failure per frame, and the report says what the tables hold
     [(captions, caption_frames)] = table_rows(
@@ -431,7 +432,16 @@ def job(demo_dataset):
 PROV = Provenance("m", None, "e", "b2:s", "{}", "{}", "run-1")
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# Derandomized, as the poison-record fuzz: CI sees the same examples every time
+# (POUTINE_FUZZ_EXAMPLES=5000 for a longer hunt).
+FUZZ = dict(derandomize=True, database=None, deadline=None)
+
+
+@settings(
+    max_examples=int(os.environ.get("POUTINE_FUZZ_EXAMPLES", "400")),
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+    **FUZZ,
+)
 @given(result=results)
 def test_any_generation_result_becomes_a_caption_or_a_failure_the_store_takes(job, result):
     tracker = AnswerTracker(RetryPolicy(max_attempts=1))
@@ -457,7 +467,7 @@ def test_any_generation_result_becomes_a_caption_or_a_failure_the_store_takes(jo
         assert row["raw_text"] is None or len(row["raw_text"]) <= 4 * RAW_TEXT_LIMIT
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=int(os.environ.get("POUTINE_FUZZ_EXAMPLES", "300")), **FUZZ)
 @given(text=answer_texts)
 def test_a_caption_is_valid_unicode_without_control_characters(text):
     from poutine_label.answers import validate_answer
