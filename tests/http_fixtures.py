@@ -62,8 +62,50 @@ def transformers_serve(model_dir: Path, timeout_s: float = 120.0) -> Iterator[st
         log.close()
 
 
+class LoopbackServer:
+    """An asyncio server on 127.0.0.1, on an event loop in a thread of its own: a subclass answers
+    each connection in ``_handle`` and calls ``_start`` once its state is set."""
+
+    port: int
+
+    def _start(self) -> None:
+        self.port = free_port()
+        self._loop = asyncio.new_event_loop()
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._serve, args=(ready,), daemon=True)
+        self._thread.start()
+        ready.wait(10)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def _serve(self, ready: threading.Event) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._server = self._loop.run_until_complete(
+            asyncio.start_server(self._handle, "127.0.0.1", self.port)
+        )
+        ready.set()
+        self._loop.run_forever()
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        async def shutdown() -> None:  # end the handlers still at work (a trickle the client left)
+            self._server.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(timeout=5)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5)
+
+
 @dataclass
-class FaultyProxy:
+class FaultyProxy(LoopbackServer):
     """An HTTP/1.1 proxy that injects faults before forwarding to ``upstream``.
 
     ``faults`` is consumed one per request: ``"drop"`` closes the connection without answering,
@@ -89,24 +131,8 @@ class FaultyProxy:
     port: int = 0
 
     def __post_init__(self) -> None:
-        self.port = free_port()
-        self._loop = asyncio.new_event_loop()
-        self._ready = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-        self._ready.wait(10)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}/v1"
-
-    def _serve(self) -> None:
-        asyncio.set_event_loop(self._loop)
-        self._released = asyncio.Event()
-        server = self._loop.run_until_complete(asyncio.start_server(self._handle, "127.0.0.1", self.port))
-        self._server = server
-        self._ready.set()
-        self._loop.run_forever()
+        self._released = asyncio.Event()  # bound to the server's loop when first awaited there
+        self._start()
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
@@ -189,18 +215,6 @@ class FaultyProxy:
         """Forward the held requests, and every later one that is to be held."""
         self._loop.call_soon_threadsafe(self._released.set)
 
-    def close(self) -> None:
-        async def shutdown() -> None:  # end the handlers still at work (a trickle the client left)
-            self._server.close()
-            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-
-        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(timeout=5)
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5)
-
 
 @dataclass
 class Reply:
@@ -216,31 +230,14 @@ class Reply:
     encoding: str | None = None
 
 
-class ScriptedServer:
+class ScriptedServer(LoopbackServer):
     """An HTTP/1.1 server on loopback whose ``script(n, request_body)`` gives the ``n``-th reply."""
 
     def __init__(self, script: Callable[[int, bytes], Reply]) -> None:
         self.script = script
         self.requests = 0
         self.bytes_sent = 0
-        self.port = free_port()
-        self._loop = asyncio.new_event_loop()
-        ready = threading.Event()
-        self._thread = threading.Thread(target=self._serve, args=(ready,), daemon=True)
-        self._thread.start()
-        ready.wait(10)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}/v1"
-
-    def _serve(self, ready: threading.Event) -> None:
-        asyncio.set_event_loop(self._loop)
-        self._server = self._loop.run_until_complete(
-            asyncio.start_server(self._handle, "127.0.0.1", self.port)
-        )
-        ready.set()
-        self._loop.run_forever()
+        self._start()
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
@@ -286,15 +283,3 @@ class ScriptedServer:
             writer.write(b"0\r\n\r\n")
         await writer.drain()
         return reply.declared_length is None
-
-    def close(self) -> None:
-        async def shutdown() -> None:
-            self._server.close()
-            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-
-        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(timeout=5)
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5)
