@@ -13,7 +13,9 @@ An engine that only implements ``generate(chunk)`` is driven through the core's
 A dead engine stops the run (``EngineError``): either raised by the engine, or seen as
 ``max_in_flight`` answers in a row that failed in transport (every endpoint down), or as every
 answer so far having failed so when the stream runs dry. Those frames are not done: a re-run asks
-them again.
+them again. A server that answered, however badly (a ``bad_response``, invalid JSON, a schema
+failure), is not a dead engine: such answers never count toward it, and end as failures that are
+done (a burst of them costs those frames their captions, never the run).
 """
 
 from __future__ import annotations
