@@ -26,6 +26,9 @@ from poutine_label.store import CaptionStore
 # an answer that clears the screen, retitles the window, hides text with a NUL, reverses what
 # follows (RLO), starts a C1 CSI sequence, and carries Rich markup and an emoji code
 ANSWER = "Clear\x1b[2J road\x1b]0;pwned\x07 ahead\x00 \u202eevil [bold red]loud[/] \x9b31m :smile: ok"
+# what of it a caption may hold (the answer policy refuses C0/C1 controls in a caption, so the
+# run stores ANSWER as a failure's raw text only): bidi overrides, Rich markup, an emoji code
+CAPTION = "Clear road ahead \u202eevil [bold red]loud[/] :smile: ok"
 CATEGORY = "Cat\x1b[31m\u2066egory\x7f"
 # raw characters that must never reach stdout or stderr, and how each is shown instead
 RAW = {
@@ -103,7 +106,7 @@ def hostile_store(demo_dataset, tmp_path, scripted_engine) -> Path:
             store=store_dir,
             engine="scripted",
             model="scripted-model",
-            engine_options={"explanation": ANSWER, "yes": "pedestrian"},
+            engine_options={"explanation": CAPTION, "yes": "pedestrian"},
         )
     )
     assert report.captions == 6
@@ -145,10 +148,12 @@ def test_inspect_tables_escape_answers_and_dataset_text(runner, hostile_store, n
     shown = result.stdout
     if name == "summary":
         assert "Cat\\x1b[31m\\u2066egory\\x7f" in shown  # captions by group
+    elif name == "sql-failures":
+        assert "Clear\\x1b[2J" in shown and "\\u202eevil" in shown and "\\x9b31m" in shown
     else:
-        assert "Clear\\x1b[2J" in shown and "\\u202eevil" in shown  # the start of the answer
-    if name in ("show", "sql", "sql-failures"):  # the whole answer is shown (not shortened)
-        assert "[bold red]loud[/]" in shown and ":smile:" in shown and "\\x9b31m" in shown
+        assert "\\u202eevil" in shown  # the caption's text
+    if name in ("show", "sql", "sql-failures"):  # the whole text is shown (not shortened)
+        assert "[bold red]loud[/]" in shown and ":smile:" in shown
 
 
 @pytest.mark.parametrize("name", ["show", "sample", "sql-failures"])
@@ -164,7 +169,7 @@ def test_inspect_json_keeps_the_values_and_no_raw_byte(runner, hostile_store, na
         value = data[0]["explanation"]
     else:
         value = data[0]["raw_text"]
-    assert value == ANSWER  # the value is kept exactly
+    assert value == (ANSWER if name == "sql-failures" else CAPTION)  # the value is kept exactly
 
 
 def test_a_real_process_writes_escaped_paths_and_never_crashes_on_a_surrogate(hostile_store, tmp_path):
