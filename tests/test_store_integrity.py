@@ -5,6 +5,7 @@ take is named instead of costing the others."""
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -187,11 +188,16 @@ def test_temporaries_of_a_killed_writer_are_reported_and_cleaned(tmp_path, runne
     )
     store.writer("r2").close()  # the next run deletes the stale one
     assert not stale.exists() and fresh.exists() and maint.check(store.root)["ok"]
-    os.utime(fresh, (old, old))
-    assert maint.repair(store.root)["removed_temporaries"] == ["captions/r9/part-000000.parquet.tmp"]
     fresh.write_bytes(b"again")
-    assert maint.compact(store.root).removed_temporaries == 1  # compaction: no writer, all go
-    assert not list(store.root.rglob("*.tmp")) and store.count("captions") == 1
+    assert maint.compact(store.root).removed_temporaries == 0  # a fresh one may be an old version's writer's
+    assert fresh.exists()
+    os.utime(fresh, (old, old))
+    repaired = maint.repair(store.root)  # quarantined, not deleted: it might hold the only copy of rows
+    assert repaired["quarantined_temporaries"] == ["captions/r9/part-000000.parquet.tmp"]
+    assert (
+        store.root / repaired["quarantine"] / "captions/r9/part-000000.parquet.tmp"
+    ).read_bytes() == b"again"
+    assert not maint.temporaries(store.root) and store.count("captions") == 1
 
 
 def test_run_refuses_a_folder_that_is_not_a_store(demo_dataset, tmp_path, runner, scripted_engine):
@@ -315,14 +321,24 @@ def test_rows_the_store_cannot_take_are_named_and_the_rest_stored(tmp_path):
     assert store.done_ids() == {"b2:good", "b2:nan", "b2:huge-index", "b2:list-text"}
 
 
-def test_a_disk_error_is_not_a_row_problem(tmp_path, monkeypatch):
+def test_a_full_disk_is_one_store_error_that_keeps_the_rows_and_leaves_no_partial_file(tmp_path, monkeypatch):
     store = CaptionStore.create(tmp_path / "s")
     w = store.writer("r1")
     w.add("captions", caption("b2:1"))
-    monkeypatch.setattr(
-        "poutine_label.store.writer.write_part_atomic",
-        lambda path, table: (_ for _ in ()).throw(OSError(28, "No space left on device")),
-    )
-    with pytest.raises(OSError, match="No space left"):
-        w.flush()
+
+    def full(table, where, **kwargs):
+        where.write(b"PAR1 half a part")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr("poutine_label.store.writer.pq.write_table", full)
+        with pytest.raises(StoreError) as info:
+            w.flush()
+    message = str(info.value)
+    assert message.startswith(f"disk full writing {store.root}/captions/r1/part-000000.parquet: ")
+    assert f"free space on the file system holding {store.root}" in message
+    assert "kept in memory" in message and "df -h" in (info.value.hint or "")
     assert w.pending() == 1 and not w.rejected  # kept for the next flush
+    assert not list(store.root.rglob("*.tmp")) and not store.parts("captions")
+    w.close()  # the disk has room again
+    assert store.count("captions") == 1

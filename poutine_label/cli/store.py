@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
@@ -12,10 +13,15 @@ from poutine_label.cli.output import emit_json
 from poutine_label.errors import StoreError
 from poutine_label.store import CaptionStore
 from poutine_label.store.maintenance import check, compact, problems_line, repair
+from poutine_label.store.meta import FormatFileError
 
 app = typer.Typer(help="Maintain a caption store.", no_args_is_help=True)
 
 StoreOpt = Annotated[Path, typer.Option("--store", help="caption store folder")]
+WaitOpt = Annotated[
+    bool,
+    typer.Option("--wait", help="wait for the runs writing into the store to finish instead of refusing"),
+]
 
 
 @app.command("init")
@@ -25,8 +31,8 @@ def init_command(
         bool,
         typer.Option(
             "--adopt",
-            help="restore poutine-store.json of a store whose format file was deleted "
-            "(refused if the folder holds any file a store does not)",
+            help="restore poutine-store.json of a store whose format file was deleted or is broken "
+            "(the broken one is quarantined; refused if the folder holds any file a store does not)",
         ),
     ] = False,
 ) -> None:
@@ -42,10 +48,14 @@ def init_command(
 def compact_command(
     store: StoreOpt,
     target_rows: Annotated[int, typer.Option("--target-rows", min=1, help="rows per merged part")] = 200_000,
+    wait: WaitOpt = False,
 ) -> None:
-    """Merge small parts into large ones without changing the content (run when no job writes)."""
+    """Merge small parts into large ones without changing the content.
+
+    Refused (exit 3, naming the run) while a run writes into the store, unless --wait.
+    """
     opened = CaptionStore.open(store)
-    emit_json(asdict(compact(opened.root, target_rows=target_rows)))
+    emit_json(asdict(compact(opened.root, target_rows=target_rows, wait_s=math.inf if wait else 0.0)))
 
 
 @app.command("check")
@@ -55,10 +65,11 @@ def check_command(
         bool,
         typer.Option(
             "--repair",
-            help="quarantine bad parts and run records, finish compactions, delete stale temporaries "
-            "(run when no job writes)",
+            help="finish or roll back compactions; quarantine bad, foreign and linked parts, broken run "
+            "records and stale temporaries; rebuild a broken poutine-store.json (refused while a run writes)",
         ),
     ] = False,
+    wait: WaitOpt = False,
     deep: Annotated[
         bool, typer.Option("--deep", help="also read every data page, not only footers (reads everything)")
     ] = False,
@@ -67,9 +78,17 @@ def check_command(
 
     Prints the report as JSON; with --repair, what was repaired and the check after it.
     """
-    opened = CaptionStore.open(store)
+    rebuilt = None
+    try:
+        opened = CaptionStore.open(store)
+    except FormatFileError:
+        if not fix:
+            raise
+        opened = CaptionStore.create(store, adopt=True)  # quarantines the broken format file
+        rebuilt = str(opened.root / "poutine-store.json")
     if fix:
-        repaired = repair(opened.root, deep=deep)
+        repaired = repair(opened.root, deep=deep, wait_s=math.inf if wait else 0.0)
+        repaired["rebuilt_format_file"] = rebuilt
         report = check(opened.root, deep=deep)
         emit_json({**report, "repaired": repaired})
     else:

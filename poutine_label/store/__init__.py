@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Iterator
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +36,16 @@ import duckdb
 import pyarrow as pa
 import pyarrow.dataset as pads
 
-from poutine_label import __version__
 from poutine_label.errors import StoreError
-from poutine_label.store.integrity import good_parts, good_run_files, read_run_records, remove_temporaries
+from poutine_label.store.diskio import quarantine_stamp, write_atomic
+from poutine_label.store.integrity import (
+    LeftOut,
+    good_run_files,
+    known_run_ids,
+    part_listing,
+    read_run_records,
+    remove_temporaries,
+)
 from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
@@ -47,12 +54,24 @@ from poutine_label.store.layout import (
     TABLES,
     part_files,
     run_path,
-    unrelated_entries,
+)
+from poutine_label.store.meta import (
+    FormatFileError,
+    ensure_store_id,
+    new_meta,
+    read_meta,
+    rebuild_meta,
+    write_meta,
 )
 from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
-__all__ = ["CaptionStore", "StoreWriter"]
+__all__ = ["CaptionStore", "StoreWarning", "StoreWriter"]
+
+
+class StoreWarning(UserWarning):
+    """Parts a reader left out of the views (foreign or linked parts): ``store check`` lists them."""
+
 
 _VIEW_SQL = {
     "captions": "SELECT * FROM {src} QUALIFY row_number() OVER (PARTITION BY caption_id ORDER BY created_at, run_id) = 1",
@@ -104,10 +123,6 @@ def fetch_row(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any] | None
     return row
 
 
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
 def _sql_list(paths: list[Path]) -> str:
     return "[" + ", ".join("'" + str(p).replace("'", "''") + "'" for p in paths) + "]"
 
@@ -139,6 +154,8 @@ class CaptionStore:
     def __init__(self, root: Path, meta: dict[str, Any]) -> None:
         self.root = Path(root)
         self.meta = meta
+        # table -> the parts the last listing left out ({path, kind, reason}; see good_parts)
+        self.left_out: dict[str, list[dict[str, str]]] = {}
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -153,16 +170,13 @@ class CaptionStore:
             raise StoreError(
                 f"no caption store at {root}", hint="check --store, or run `poutine-label run` to create one"
             )
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise StoreError(f"{meta_path}: unreadable store metadata ({exc})") from exc
+        meta = read_meta(root)
         if meta.get("format") != FORMAT_NAME:
             raise StoreError(
-                f"{meta_path}: not a poutine-label caption store (format={meta.get('format')!r})"
+                f"{meta_path}: not a poutine-label caption store (format={str(meta.get('format'))[:80]!r})"
             )
-        version = meta.get("format_version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
+        version = meta["format_version"]
+        if version > FORMAT_VERSION:
             raise StoreError(
                 f"{root}: store format version {version} is newer than this poutine-label reads ({FORMAT_VERSION})",
                 hint="upgrade poutine-label (pip install -U poutine-label)",
@@ -172,6 +186,7 @@ class CaptionStore:
             from poutine_label.store.migrations import migrate
 
             migrate(store, version)
+        ensure_store_id(root, store.meta)
         return store
 
     @classmethod
@@ -179,48 +194,55 @@ class CaptionStore:
         """A new store in a missing or empty folder (a folder holding other files is refused).
 
         ``adopt``: write the format file into a folder that holds only a store's files (a store
-        whose ``poutine-store.json`` was deleted); anything else in it is refused.
+        whose ``poutine-store.json`` was deleted, or is broken: it is quarantined and rebuilt,
+        ``meta.rebuild_meta``); anything else in it is refused.
         """
         root = Path(root)
         meta_path = root / FORMAT_FILE
         if meta_path.is_file():
+            try:
+                return cls.open(root)
+            except FormatFileError:
+                if not adopt:
+                    raise
+            rebuild_meta(root, quarantine_stamp())
             return cls.open(root)
         if root.is_dir() and any(root.iterdir()):
             if not adopt:
                 raise _not_a_store(root)
-            unrelated = unrelated_entries(root)
-            if unrelated:
-                raise StoreError(
-                    f"{root} holds {unrelated[0]}, which is no file of a caption store: not adopted",
-                    hint="choose an empty or new folder for a new store",
-                )
+            rebuild_meta(root, quarantine_stamp())
+            return cls.open(root)
         root.mkdir(parents=True, exist_ok=True)
-        meta = {
-            "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
-            "created_by": f"poutine-label {__version__}",
-            "created_at": _now(),
-        }
-        tmp = meta_path.with_name(meta_path.name + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, meta_path)
+        meta = new_meta()
+        write_meta(root, meta)
         for table in TABLES:
             (root / table).mkdir(exist_ok=True)
         (root / RUNS).mkdir(exist_ok=True)
         return cls(root, meta)
 
+    @property
+    def store_id(self) -> str | None:
+        """The store's id (``meta.py``; None for a store this process could not give one)."""
+        value = self.meta.get("store_id")
+        return value if isinstance(value, str) else None
+
     # ------------------------------------------------------------------ writing
     def writer(self, run_id: str, **kwargs: Any) -> StoreWriter:
-        """A writer for one run; first deletes temporaries a killed writer left (``integrity.py``)."""
+        """A writer for one run (it holds the store lock shared: ``locks.py``); then deletes the
+        temporaries a killed writer left (``integrity.py``)."""
+        writer = StoreWriter(
+            self.root, run_id, known_ids=self.caption_ids(), store_id=self.store_id, **kwargs
+        )
         remove_temporaries(self.root)
-        return StoreWriter(self.root, run_id, known_ids=self.caption_ids(), **kwargs)
+        return writer
 
     def write_run(self, record: dict[str, Any]) -> Path:
+        """Write a run record atomically; a full disk is a StoreError naming the store."""
         path = run_path(self.root, record["run_id"])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        text = json.dumps(record, indent=2, sort_keys=True, default=str) + "\n"
+        write_atomic(
+            self.root, path, text.encode("utf-8"), kept="the previous version of this run record is kept"
+        )
         return path
 
     # ------------------------------------------------------------------ reading
@@ -229,8 +251,27 @@ class CaptionStore:
         return part_files(self.root, table)
 
     def good_parts(self, table: str) -> list[Path]:
-        """The table's parts; a StoreError naming the first part whose schema is not the table's."""
-        return good_parts(self.root, table)
+        """The table's parts readers use; a StoreError naming the first part whose schema is not the
+        table's. Foreign and linked parts, and the side of a pending compaction that is not the
+        truth, are left out: listed in :attr:`left_out` and warned about (:class:`StoreWarning`)."""
+        listing = part_listing(self.root, table, self.store_id, known_run_ids(self.root))
+        self._note_left_out(table, listing.left_out)
+        return listing.parts
+
+    def _note_left_out(self, table: str, left_out: list[LeftOut]) -> None:
+        self.left_out[table] = [
+            {"path": str(item.path.relative_to(self.root)), "kind": item.kind, "reason": item.reason}
+            for item in left_out
+        ]
+        shown = [item for item in left_out if item.kind != "compaction"]
+        if shown:
+            first = self.left_out[table][left_out.index(shown[0])]
+            warnings.warn(
+                f"{self.root}: {len(shown)} {table} part(s) left out of the views, first {first['path']}: "
+                f"{first['reason']} (`poutine-label store check --repair` quarantines them)",
+                StoreWarning,
+                stacklevel=3,
+            )
 
     def run_records(self) -> list[dict[str, Any]]:
         """Every ``runs/*.json`` record; a StoreError naming the first broken one."""

@@ -13,7 +13,14 @@ Every reader of the store (:class:`poutine_label.store.CaptionStore`) refuses a 
 meeting one fail with a store error, exit 3). ``poutine-label store check --repair`` moves bad parts and broken run records to
 ``STORE/quarantine/<time>/`` (the same relative path; nothing is deleted).
 
-A run record (``runs/<run_id>.json``) is broken when it is not a JSON object.
+A part is *left out* of the views (reported by ``store check``, quarantined by ``--repair``, and
+counted in :attr:`Listing.left_out` so that a reader can say so) when it is *foreign*: stamped with
+another store's id (``layout.STORE_ID_KEY``), or, written before stamps existed, holding rows of a
+run that has no record here; when it is reached through a symbolic link (``layout.linked_entry``);
+or while a pending compaction replaces it (``journal.hidden_parts``).
+
+A run record (``runs/<run_id>.json``) is broken when it is not a JSON object or the strict model of
+``records.py`` refuses it; a record reached through a symbolic link is left out unread.
 
 Temporaries (``*.tmp``) are files a writer renames into place once complete; one left behind is
 garbage from a killed writer. A writer rewrites its temporary from start to end within seconds,
@@ -37,13 +44,25 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poutine_label.errors import StoreError
-from poutine_label.store.layout import QUARANTINE, TABLES, TMP_SUFFIX, part_files, run_record_files
+from poutine_label.store.journal import hidden_parts
+from poutine_label.store.layout import (
+    QUARANTINE,
+    STORE_ID_KEY,
+    TABLES,
+    TMP_SUFFIX,
+    linked_entry,
+    part_files,
+    run_record_files,
+)
+from poutine_label.store.records import run_record_error
 
 STALE_TMP_S = 600.0
 REPAIR_HINT = "run `poutine-label store check --repair --store {root}` to quarantine it"
 
 _verdicts: dict[tuple[str, int, int, str], str | None] = {}
 _rows: dict[tuple[str, int, int], int] = {}  # a good footer's row count, keyed like _verdicts
+_stamps: dict[tuple[str, int, int], str | None] = {}  # a good footer's store id
+_run_ids: dict[tuple[str, int, int], frozenset[str]] = {}  # an unstamped part's run ids
 
 
 @dataclass(frozen=True)
@@ -108,12 +127,54 @@ def _judge(path: Path, stat_key: tuple[str, int, int], expected: pa.Schema) -> s
     try:
         with pq.ParquetFile(path) as file:
             schema, rows = file.schema_arrow, file.metadata.num_rows
+            stamp = (file.metadata.metadata or {}).get(STORE_ID_KEY)
     except (OSError, pa.ArrowException) as exc:
         return f"unreadable:{' '.join(str(exc).split())}"
     problem = schema_problem(schema, expected)
     if problem is not None:
         return f"schema:{problem}"
     _rows[stat_key] = rows
+    _stamps[stat_key] = stamp.decode("utf-8", "replace") if stamp is not None else None
+    return None
+
+
+def _stat_key(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return (str(path), st.st_size, st.st_mtime_ns)
+
+
+def part_stamp(path: Path) -> str | None:
+    """The id of the store that wrote a good part (None: written before stamps existed)."""
+    key = _stat_key(path)
+    if key not in _stamps:
+        stamp = (pq.read_metadata(path).metadata or {}).get(STORE_ID_KEY)
+        _stamps[key] = stamp.decode("utf-8", "replace") if stamp is not None else None
+    return _stamps[key]
+
+
+def part_run_ids(path: Path) -> frozenset[str]:
+    """The run ids a part's rows carry (an unstamped part's provenance; read once per version)."""
+    key = _stat_key(path)
+    if key not in _run_ids:
+        file = pq.ParquetFile(path)
+        if "run_id" not in file.schema_arrow.names:
+            _run_ids[key] = frozenset()
+        else:
+            column = file.read(columns=["run_id"]).column(0).drop_null()
+            _run_ids[key] = frozenset(column.unique().to_pylist())
+    return _run_ids[key]
+
+
+def foreign_reason(path: Path, store_id: str | None, known_runs: set[str]) -> str | None:
+    """Why a good part belongs to another store, or None (it is this store's, or cannot be told)."""
+    stamp = part_stamp(path)
+    if stamp is not None:
+        if store_id is not None and stamp != store_id:
+            return f"written by another store (id {stamp[:40]})"
+        return None
+    strangers = sorted(part_run_ids(path) - known_runs)
+    if strangers:
+        return f"rows of run {strangers[0][:80]}, which has no record in this store"
     return None
 
 
@@ -134,9 +195,10 @@ def data_problem(path: Path, table: str) -> BadPart | None:
 
 
 def bad_parts(root: Path, table: str, *, deep: bool = False) -> list[BadPart]:
-    """The table's bad parts: footer and schema; with ``deep``, every data page too."""
+    """The table's bad parts: footer and schema; with ``deep``, every data page too (a part reached
+    through a link is not read: :func:`linked_items`)."""
     out = []
-    parts = part_files(root, table)
+    parts = [p for p in part_files(root, table) if linked_entry(root, p) is None]
     for path, bad in zip(parts, _judge_all(parts, table), strict=True):
         if bad is None and deep:
             bad = data_problem(path, table)
@@ -161,16 +223,78 @@ def _judge_all(paths: list[Path], table: str) -> list[BadPart | None]:
         return list(pool.map(lambda p: part_problem(p, table), paths))
 
 
-def good_parts(root: Path, table: str) -> list[Path]:
-    """The table's parts, or a StoreError naming the first bad one."""
-    parts = part_files(root, table)
-    for path, bad in zip(parts, _judge_all(parts, table), strict=True):
+@dataclass(frozen=True)
+class LeftOut:
+    """A part (or run record) that readers leave out: ``kind`` foreign | linked | compaction."""
+
+    path: Path
+    kind: str
+    reason: str
+
+
+@dataclass
+class Listing:
+    """The parts a table's readers use, and those they leave out (with why)."""
+
+    parts: list[Path]
+    left_out: list[LeftOut]
+
+
+def linked_items(root: Path, paths: list[Path]) -> list[LeftOut]:
+    """The links through which ``paths`` are reached, once each (the link, not what it points to)."""
+    found: dict[Path, LeftOut] = {}
+    for path in paths:
+        link = linked_entry(root, path)
+        if link is not None and link not in found:
+            target = os.path.realpath(link)
+            where = "outside the store" if not Path(target).is_relative_to(root.resolve()) else "in the store"
+            found[link] = LeftOut(link, "linked", f"a symbolic link to {where}")
+    return list(found.values())
+
+
+def part_listing(
+    root: Path,
+    table: str,
+    store_id: str | None,
+    known_runs: set[str],
+    hidden: dict[Path, str] | None = None,
+) -> Listing:
+    """The table's parts as readers see them, or a StoreError naming the first bad one.
+
+    ``known_runs``: the run ids with a record here; ``hidden``: the parts a pending compaction
+    hides (:func:`journal.hidden_parts`, read once per call when None).
+    """
+    hidden = hidden_parts(root) if hidden is None else hidden
+    paths = part_files(root, table)
+    links = linked_items(root, paths)
+    linked = {link.path for link in links}
+    paths = [p for p in paths if not any(p == link or link in p.parents for link in linked)]
+    for path, bad in zip(paths, _judge_all(paths, table), strict=True):
         if bad is not None:
             raise StoreError(
                 f"{root}/{table}/{path.parent.name}/{path.name}: {bad.kind}: {bad.reason}",
                 hint=REPAIR_HINT.format(root=root),
             )
-    return parts
+    good: list[Path] = []
+    left_out = list(links)
+    for path in paths:
+        if path in hidden:
+            left_out.append(LeftOut(path, "compaction", hidden[path]))
+        elif (why := foreign_reason(path, store_id, known_runs)) is not None:
+            left_out.append(LeftOut(path, "foreign", why))
+        else:
+            good.append(path)
+    return Listing(good, left_out)
+
+
+def known_run_ids(root: Path) -> set[str]:
+    """The run ids with a record file in this store (as named by their files)."""
+    return {path.stem for path in run_record_files(root) if linked_entry(root, path) is None}
+
+
+def good_parts(root: Path, table: str, store_id: str | None = None) -> list[Path]:
+    """The table's parts readers use, or a StoreError naming the first bad one."""
+    return part_listing(root, table, store_id, known_run_ids(root)).parts
 
 
 def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:
@@ -178,30 +302,49 @@ def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:
         record = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         return None, f"unreadable ({exc.strerror or exc})"
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        return None, f"not JSON ({exc})"
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        return None, f"not JSON ({' '.join(str(exc).split())[:200]})"
     if not isinstance(record, dict):
         return None, f"not a JSON object ({type(record).__name__})"
+    problem = run_record_error(record, path.stem)
+    if problem is not None:
+        return None, problem
     return record, None
 
 
 def run_record_problem(path: Path) -> str | None:
-    """Why a run record is broken (unreadable, not JSON, not an object), or None."""
+    """Why a run record is broken (unreadable, not JSON, not a valid record), or None."""
     return _load_run_record(path)[1]
+
+
+def _own_run_record_files(root: Path) -> list[Path]:
+    """The run record files, without those reached through a link (:func:`linked_run_records`)."""
+    return [path for path in run_record_files(root) if linked_entry(root, path) is None]
+
+
+def linked_run_records(root: Path) -> list[LeftOut]:
+    return linked_items(root, run_record_files(root))
 
 
 def run_records(root: Path) -> Iterator[tuple[Path, dict[str, Any]]]:
     """Every run record that is sound, with its path (broken ones are left out: :func:`run_record_problem`)."""
-    for path in run_record_files(root):
+    for path in _own_run_record_files(root):
         record, _ = _load_run_record(path)
         if record is not None:
             yield path, record
 
 
+def broken_run_records(root: Path) -> list[tuple[Path, str]]:
+    """Every broken run record with why (linked ones are not read: :func:`linked_run_records`)."""
+    return [
+        (p, problem) for p in _own_run_record_files(root) if (problem := run_record_problem(p)) is not None
+    ]
+
+
 def _checked_run_records(root: Path) -> list[tuple[Path, dict[str, Any]]]:
     """Every run record with its path, or a StoreError naming the first broken one."""
     records = []
-    for path in run_record_files(root):
+    for path in _own_run_record_files(root):
         record, problem = _load_run_record(path)
         if record is None:
             raise StoreError(

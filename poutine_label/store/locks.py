@@ -35,6 +35,7 @@ import fcntl
 import json
 import os
 import socket
+import time
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -43,8 +44,9 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from poutine_label.errors import StoreError
+from poutine_label.store.diskio import write_atomic
 from poutine_label.store.integrity import run_records
-from poutine_label.store.layout import LOCKS
+from poutine_label.store.layout import LOCKS, STORE_LOCK
 
 GATE_NAME = "gate"
 SHARD_GLOB = "shard-*of*.lock"
@@ -285,8 +287,129 @@ def mark_crashed(root: str | os.PathLike[str], run_ids: Iterable[str]) -> list[s
             error=CRASHED_ERROR,
             crash_noticed_at=datetime.now(UTC).isoformat(timespec="seconds"),
         )
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        text = json.dumps(record, indent=2, sort_keys=True, default=str) + "\n"
+        write_atomic(root, path, text.encode("utf-8"), kept="the record still says running")
         marked.append(run_id)
     return marked
+
+
+# ---------------------------------------------------------------------- the store lock
+# ``locks/store.lock``: every StoreWriter holds it shared for its life; ``store compact`` and
+# ``store check --repair`` hold it exclusive (and write who they are into it), so maintenance never
+# rewrites or moves a part while a writer has one half written, and no writer starts meanwhile.
+def _open_store_lock(root: Path) -> BinaryIO:
+    (root / LOCKS).mkdir(parents=True, exist_ok=True)
+    return open(root / STORE_LOCK, "a+b")
+
+
+def _maintenance_words(root: Path) -> str:
+    holder = _read_holder(root / STORE_LOCK)
+    return (
+        f"`store {holder.get('command', 'maintenance')}` (host {holder.get('host', '?')}, "
+        f"pid {holder.get('pid', '?')})"
+    )
+
+
+def take_writer_lock(root: str | os.PathLike[str]) -> BinaryIO | None:
+    """The shared store lock of a writer (None where the file system has no flock), or a
+    :class:`StoreError` naming the maintenance that holds it exclusive."""
+    root = Path(root)
+    try:
+        fh = _open_store_lock(root)
+    except OSError as exc:
+        if exc.errno in _NO_FLOCK:
+            return None
+        raise
+    try:
+        if not _try_lock(fh, fcntl.LOCK_SH):
+            raise StoreError(
+                f"{root}: {_maintenance_words(root)} is rewriting this store's parts",
+                hint="wait for it to finish, then re-run the same command (a run resumes)",
+            )
+    except OSError as exc:
+        fh.close()
+        if exc.errno in _NO_FLOCK:
+            return None
+        raise
+    except BaseException:
+        fh.close()
+        raise
+    return fh
+
+
+def release_lock(fh: BinaryIO | None) -> None:
+    if fh is None:
+        return
+    with contextlib.suppress(OSError):
+        fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+    fh.close()
+
+
+def live_runs(root: str | os.PathLike[str]) -> list[str]:
+    """Run ids whose record says ``running`` and whose process is not known to be gone."""
+    root = Path(root)
+    this_host = socket.gethostname()
+    return [
+        str(record.get("run_id", path.stem))
+        for path, record in run_records(root)
+        if record.get("status") == "running" and not _is_dead(root, record, this_host)
+    ]
+
+
+def _busy_message(root: Path, command: str, runs: list[str]) -> StoreError:
+    if runs:
+        first = _read_run_holder(root, runs[0])
+        who = f"run {runs[0]}{first}" + (f" and {len(runs) - 1} more" if len(runs) > 1 else "")
+        what = f"{who} is writing into this store"
+    else:
+        what = "a writer (`inspect audit`, or a run starting) holds this store's lock"
+    return StoreError(
+        f"{root}: {what}; `store {command}` does not run meanwhile",
+        hint="wait for it to finish, or pass --wait; if that run is dead, `store check` names it "
+        "once its lock is free",
+    )
+
+
+def _read_run_holder(root: Path, run_id: str) -> str:
+    for _path, record in run_records(root):
+        if record.get("run_id") == run_id:
+            return f" (host {record.get('host', '?')}, pid {record.get('pid', '?')})"
+    return ""
+
+
+@contextlib.contextmanager
+def maintenance_lock(
+    root: str | os.PathLike[str], command: str, *, wait_s: float = 0.0, poll_s: float = 0.5
+) -> Iterator[None]:
+    """Hold the store lock exclusive for ``store <command>``: refused with a :class:`StoreError`
+    naming the run while a run is alive or any writer holds the lock, unless it frees up within
+    ``wait_s`` seconds. A record still ``running`` whose process is alive counts even where the
+    file system has no flock (a run of an older version, or another node)."""
+    root = Path(root)
+    deadline = time.monotonic() + wait_s
+    fh: BinaryIO | None = _open_store_lock(root)
+    try:
+        while True:
+            runs = live_runs(root)
+            locked = True
+            if not runs and fh is not None:
+                try:
+                    locked = _try_lock(fh)
+                except OSError as exc:
+                    if exc.errno not in _NO_FLOCK:
+                        raise
+                    locked = True  # no flock here: the run records are all we can go by
+            if locked and not runs:
+                break
+            if time.monotonic() >= deadline:
+                raise _busy_message(root, command, runs)
+            time.sleep(poll_s)
+        if fh is not None:
+            fh.seek(0)
+            fh.truncate()
+            holder = {"command": command, "host": socket.gethostname(), "pid": os.getpid()}
+            fh.write((json.dumps(holder, sort_keys=True) + "\n").encode())
+            fh.flush()
+        yield
+    finally:
+        release_lock(fh)

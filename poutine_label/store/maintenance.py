@@ -1,171 +1,106 @@
 """Store maintenance: ``compact`` (merge small parts), ``check`` (is every file sound) and ``repair``.
 
 ``check`` validates every part's footer and schema against its table (``integrity.py``), every
-run record, and lists leftover temporaries, compaction journals and dead runs (records still
-``running`` whose process is gone, ``locks.py``); it is ok only when no file is bad, no temporary
-is stale and no journal is pending. ``repair`` (``store check --repair``) finishes interrupted
-compactions, moves bad parts and broken run records to ``quarantine/<time>/`` under their
-relative path (nothing is deleted), deletes stale temporaries and marks dead runs ``crashed``.
-Both, like compaction, are meant for when no job is writing.
+run record (``records.py``), and lists foreign parts (another store's, ``integrity.py``), parts
+and run records reached through a symbolic link, leftover temporaries, pending compaction
+journals and dead runs (records still ``running`` whose process is gone, ``locks.py``); it is ok
+only when none of these but dead runs and fresh temporaries is found.
 
-Compaction rewrites every table's parts into a few large ones without changing their content (all
-rows are kept, in part order; the views deduplicate as before). It is crash-safe through a
-journal:
-
-1. the new parts are written as ``*.parquet.tmp`` under ``<table>/compact-<id>/``;
-2. ``compaction-<id>.json`` (the journal) is written atomically, naming the new and the old parts;
-3. the new parts are renamed into place, the old parts deleted, the journal removed.
-
-:func:`recover` (run before every compaction and by ``store check``) finishes step 3 for a journal
-left by a crash, and deletes temporaries that no journal names (a crash before step 2: the old
-parts are still the truth). Run compaction when no job is writing to the store.
+``repair`` (``store check --repair``) and ``compact`` hold the store lock exclusive
+(``locks.maintenance_lock``): they refuse, naming the run, while a run or any writer is alive
+(``wait_s``: wait up to that long for it). ``repair`` finishes or rolls back interrupted
+compactions (``compaction.recover``), moves bad, foreign and linked parts, broken run records and
+stale temporaries to ``quarantine/<time>/`` under their relative path (nothing is deleted; a link
+is moved itself, never what it points to) and marks dead runs ``crashed``. A broken
+``poutine-store.json`` is rebuilt by ``store init --adopt`` or ``store check --repair``
+(``meta.rebuild_meta``). Compaction itself is described in ``compaction.py``.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import uuid
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.dataset as pads
-import pyarrow.parquet as pq
 
 from poutine_label.errors import StoreError
+from poutine_label.store.compaction import CompactReport, compact_tables, recover
+from poutine_label.store.diskio import Quarantine, quarantine_stamp
 from poutine_label.store.integrity import (
     bad_parts,
+    broken_run_records,
     is_stale,
+    known_run_ids,
+    linked_run_records,
+    part_listing,
     part_rows,
-    remove_temporaries,
-    run_record_problem,
     temporaries,
 )
-from poutine_label.store.layout import QUARANTINE, RUNS, TABLES, TMP_SUFFIX, part_files, run_record_files
-from poutine_label.store.locks import dead_runs, mark_crashed
-from poutine_label.store.tables import SCHEMAS
-from poutine_label.store.writer import _fsync_dir
+from poutine_label.store.journal import journals, load_journal
+from poutine_label.store.layout import JOURNAL_GLOB, RUNS, TABLES, part_files
+from poutine_label.store.locks import dead_runs, maintenance_lock, mark_crashed
+from poutine_label.store.meta import ensure_store_id, read_meta
 
-JOURNAL_GLOB = "compaction-*.json"
-
-
-@dataclass
-class CompactReport:
-    tables: dict[str, dict[str, int]] = field(default_factory=dict)
-    recovered: int = 0
-    removed_temporaries: int = 0
+__all__ = ["CompactReport", "check", "compact", "problems_line", "recover", "repair"]
 
 
-def _write_journal(root: Path, journal: dict[str, Any]) -> Path:
-    path = root / f"compaction-{journal['id']}.json"
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    tmp.write_text(json.dumps(journal, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-    _fsync_dir(root)
-    return path
-
-
-def _finish(root: Path, journal: dict[str, Any]) -> None:
-    for rel in journal["new"]:
-        final = root / rel
-        tmp = final.with_name(final.name + TMP_SUFFIX)
-        if tmp.exists():
-            os.replace(tmp, final)
-    for rel in journal["old"]:
-        (root / rel).unlink(missing_ok=True)
-    for rel in journal["old"]:
-        folder = (root / rel).parent
-        if folder.is_dir() and not any(folder.iterdir()):
-            folder.rmdir()
-
-
-def recover(root: Path) -> int:
-    """Finish interrupted compactions and delete orphaned temporaries; returns journals finished."""
+def compact(root: Path, *, target_rows: int = 200_000, wait_s: float = 0.0) -> CompactReport:
+    """Merge each table's parts (``compaction.py``); refuses a store with a bad, foreign or linked
+    part (it would be merged in) and, unless it frees up within ``wait_s``, a store being written."""
     root = Path(root)
-    finished = 0
-    named: set[Path] = set()
-    for path in sorted(root.glob(JOURNAL_GLOB)):
-        journal = json.loads(path.read_text(encoding="utf-8"))
-        named.update(root / rel for rel in journal["new"])
-        _finish(root, journal)
-        path.unlink()
-        finished += 1
-    for table in TABLES:
-        for tmp in (root / table).glob(f"compact-*/*{TMP_SUFFIX}"):
-            if tmp.with_name(tmp.name[: -len(TMP_SUFFIX)]) not in named:
-                tmp.unlink()
-        for folder in (root / table).glob("compact-*"):
-            if folder.is_dir() and not any(folder.iterdir()):
-                folder.rmdir()
-    return finished
-
-
-def compact(root: Path, *, target_rows: int = 200_000) -> CompactReport:
-    """Merge each table's parts; refuses a store with a bad part (it would be merged in)."""
-    root = Path(root)
-    for table in TABLES:
-        bad = bad_parts(root, table)
-        if bad:
+    with maintenance_lock(root, "compact", wait_s=wait_s):
+        store_id = ensure_store_id(root, read_meta(root))
+        quarantine = Quarantine(root, quarantine_stamp())
+        recovery = recover(root, quarantine)
+        if recovery.unresolved:
             raise StoreError(
-                f"{len(bad)} bad part(s), first {bad[0].path.relative_to(root)}: {bad[0].kind}: {bad[0].reason}",
-                hint=f"run `poutine-label store check --repair --store {root}` to quarantine them, then compact",
+                f"{root}: an interrupted compaction cannot be finished: {recovery.unresolved[0]}",
+                hint="what is left needs a look by hand (`poutine-label store check` lists it)",
             )
-    report = CompactReport(recovered=recover(root))
-    report.removed_temporaries = len(remove_temporaries(root, stale_only=False))
-    for table in TABLES:
-        old = part_files(root, table)
-        if len(old) <= 1:
-            report.tables[table] = {"parts_before": len(old), "parts_after": len(old), "rows": _rows(old)}
-            continue
-        cid = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:8]
-        folder = root / table / f"compact-{cid}"
-        folder.mkdir(parents=True)
-        dataset = pads.dataset([str(p) for p in old], format="parquet", schema=SCHEMAS[table])
-        new: list[Path] = []
-        writer: pq.ParquetWriter | None = None
-        rows_in_part = 0
-        total = 0
-        try:
-            for batch in dataset.to_batches():
-                if writer is None or rows_in_part >= target_rows:
-                    if writer is not None:
-                        writer.close()
-                    final = folder / f"part-{len(new):06d}.parquet"
-                    new.append(final)
-                    writer = pq.ParquetWriter(str(final) + TMP_SUFFIX, SCHEMAS[table], compression="zstd")
-                    rows_in_part = 0
-                writer.write_table(pa.Table.from_batches([batch], schema=SCHEMAS[table]))
-                rows_in_part += batch.num_rows
-                total += batch.num_rows
-        finally:
-            if writer is not None:
-                writer.close()
-        for path in new:
-            with open(str(path) + TMP_SUFFIX, "rb") as fh:
-                os.fsync(fh.fileno())
-        journal = {
-            "id": cid,
-            "table": table,
-            "new": [str(p.relative_to(root)) for p in new],
-            "old": [str(p.relative_to(root)) for p in old],
-        }
-        journal_path = _write_journal(root, journal)
-        _finish(root, journal)
-        journal_path.unlink()
-        report.tables[table] = {"parts_before": len(old), "parts_after": len(new), "rows": total}
+        report = CompactReport(recovered=recovery.finished, rolled_back=recovery.rolled_back)
+        compact_tables(root, store_id, target_rows, quarantine, report)
+        report.quarantined = quarantine.moved
     return report
 
 
-def _rows(parts: list[Path]) -> int:
-    return sum(part_rows(p) for p in parts)
+def _journal_entries(root: Path) -> list[dict[str, Any]]:
+    out = []
+    for path in sorted(root.glob(JOURNAL_GLOB)):
+        try:
+            journal = load_journal(path)
+        except StoreError as exc:
+            out.append({"journal": path.name, "phase": None, "problem": str(exc)})
+            continue
+        phase = "committed" if journal.committed(root) else "prepared"
+        out.append({"journal": path.name, "phase": phase, "table": journal.table})
+    return out
+
+
+def _foreign_and_linked(
+    root: Path, store_id: str | None
+) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
+    foreign: list[dict[str, str]] = []
+    linked: list[dict[str, str]] = []
+    known = known_run_ids(root)
+    try:
+        hidden_ok: dict[Path, str] = {}  # journals are reported on their own
+        for table in TABLES:
+            for item in part_listing(root, table, store_id, known, hidden=hidden_ok).left_out:
+                entry = {"path": str(item.path.relative_to(root)), "reason": item.reason}
+                if item.kind == "foreign":
+                    foreign.append(entry)
+                elif item.kind == "linked":
+                    linked.append(entry)
+    except StoreError:  # a bad part: reported on its own, and foreign parts once it is out
+        pass
+    for item in linked_run_records(root):
+        linked.append({"path": str(item.path.relative_to(root)), "reason": item.reason})
+    return foreign, linked
 
 
 def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
-    """Every part's footer and schema (``deep``: and data), every run record, temporaries and
-    journals; ``ok`` if sound."""
+    """Every part's footer and schema (``deep``: and data), every run record, foreign and linked
+    parts, temporaries and journals; ``ok`` if sound."""
     root = Path(root)
     unreadable: list[dict[str, str]] = []
     schema: list[dict[str, str]] = []
@@ -178,28 +113,37 @@ def check(root: Path, *, deep: bool = False) -> dict[str, Any]:
                 entry = {"part": str(part.relative_to(root)), "reason": bad[part].reason}
                 (unreadable if bad[part].kind == "unreadable" else schema).append(entry)
                 continue
+            if part.is_symlink() or not part.resolve().is_relative_to(root.resolve()):
+                continue  # linked: listed below, not read
             try:
                 rows[table] += part_rows(part)  # the footer read to validate it
             except (OSError, pa.ArrowException) as exc:  # changed since it was validated
                 unreadable.append({"part": str(part.relative_to(root)), "reason": str(exc)})
     broken_runs = [
-        {"run": str(path.relative_to(root)), "reason": problem}
-        for path in run_record_files(root)
-        if (problem := run_record_problem(path)) is not None
+        {"run": str(path.relative_to(root)), "reason": why} for path, why in broken_run_records(root)
     ]
+    try:
+        store_id = read_meta(root).get("store_id")
+    except StoreError:
+        store_id = None
+    foreign, linked = _foreign_and_linked(root, store_id if isinstance(store_id, str) else None)
     tmps = temporaries(root)
     stale = [str(p.relative_to(root)) for p in tmps if is_stale(p)]
-    journals = [str(p.relative_to(root)) for p in root.glob(JOURNAL_GLOB)]
+    journal_entries = _journal_entries(root)
     return {
         "rows": rows,
+        "store_id": store_id,
         "unreadable": unreadable,
         "schema": schema,
         "broken_runs": broken_runs,
+        "foreign": foreign,
+        "linked": linked,
         "temporaries": [str(p.relative_to(root)) for p in tmps],
         "stale_temporaries": stale,
-        "journals": journals,
+        "journals": [entry["journal"] for entry in journal_entries],
+        "journal_phases": journal_entries,
         "dead_runs": dead_runs(root),  # records still `running` whose process is gone (locks.py)
-        "ok": not (unreadable or schema or broken_runs or stale or journals),
+        "ok": not (unreadable or schema or broken_runs or foreign or linked or stale or journal_entries),
     }
 
 
@@ -209,40 +153,72 @@ def problems_line(report: dict[str, Any]) -> str:
         (len(report["unreadable"]), "unreadable part(s)"),
         (len(report["schema"]), "part(s) with another schema"),
         (len(report["broken_runs"]), "broken run record(s)"),
+        (len(report["foreign"]), "part(s) of another store"),
+        (len(report["linked"]), "symbolic link(s) in the store"),
         (len(report["stale_temporaries"]), "temporaries left by a killed writer"),
         (len(report["journals"]), "interrupted compaction(s)"),
     ]
     found = ", ".join(f"{n} {what}" for n, what in counts if n)
-    first = (report["unreadable"] + report["schema"] + report["broken_runs"])[:1]
+    first = (
+        report["unreadable"] + report["schema"] + report["broken_runs"] + report["foreign"] + report["linked"]
+    )[:1]
     if first:
-        name = first[0].get("part") or first[0].get("run")
+        name = first[0].get("part") or first[0].get("run") or first[0].get("path")
         found += f" (first: {name}: {first[0]['reason']})"
     return found
 
 
-def repair(root: Path, *, deep: bool = False) -> dict[str, Any]:
-    """Finish compactions, quarantine bad parts and broken run records, delete stale temporaries."""
+def repair(root: Path, *, deep: bool = False, wait_s: float = 0.0) -> dict[str, Any]:
+    """Finish or roll back compactions; quarantine bad, foreign and linked parts, broken run records
+    and stale temporaries; mark dead runs crashed. Refused while a run writes (``compact``)."""
     root = Path(root)
-    journals = recover(root)
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
-    target = root / QUARANTINE / stamp
-    bad = [b.path for table in TABLES for b in bad_parts(root, table, deep=deep)]
-    bad += [p for p in run_record_files(root) if run_record_problem(p) is not None]
-    moved = []
-    for path in bad:
-        rel = path.relative_to(root)
-        (target / rel).parent.mkdir(parents=True, exist_ok=True)
-        os.replace(path, target / rel)
-        moved.append(str(rel))
-        folder = path.parent
-        if folder != root / RUNS and folder.is_dir() and not any(folder.iterdir()):
-            folder.rmdir()
-    removed = [str(p.relative_to(root)) for p in remove_temporaries(root)]
-    crashed = mark_crashed(root, dead_runs(root))
+    with maintenance_lock(root, "check --repair", wait_s=wait_s):
+        quarantine = Quarantine(root, quarantine_stamp())
+        try:
+            recovery = recover(root, quarantine)
+            unresolved = recovery.unresolved
+        except StoreError as exc:  # an unreadable journal: left for a look by hand
+            recovery, unresolved = None, [str(exc)]
+        for table in TABLES:
+            for bad in bad_parts(root, table, deep=deep):
+                _move(root, quarantine, bad.path)
+        for path, _ in broken_run_records(root):
+            _move(root, quarantine, path)
+        try:
+            store_id = ensure_store_id(root, read_meta(root))
+        except StoreError:
+            store_id = None
+        foreign, linked = _foreign_and_linked(root, store_id)
+        for entry in foreign + linked:
+            _move(root, quarantine, root / entry["path"])
+        stale = [p for p in temporaries(root) if is_stale(p) and not _in_compaction(root, p)]
+        for path in stale:
+            _move(root, quarantine, path)
+        crashed = mark_crashed(root, dead_runs(root))
     return {
-        "journals_finished": journals,
-        "quarantined": moved,
-        "quarantine": str(target.relative_to(root)) if moved else None,
-        "removed_temporaries": removed,
+        "journals_finished": recovery.finished if recovery else 0,
+        "journals_rolled_back": recovery.rolled_back if recovery else 0,
+        "journals_unresolved": unresolved,
+        "quarantined": [rel for rel in quarantine.moved if not _is_temporary(rel)],
+        "quarantined_temporaries": [rel for rel in quarantine.moved if _is_temporary(rel)],
+        "quarantine": quarantine.used,
         "marked_crashed": crashed,
     }
+
+
+def _is_temporary(rel: str) -> bool:
+    return rel.endswith(".tmp") or "/compact-" in rel
+
+
+def _in_compaction(root: Path, path: Path) -> bool:
+    parts = path.relative_to(root).parts
+    return len(parts) >= 2 and parts[0] in TABLES and parts[1].startswith("compact-") and bool(journals(root))
+
+
+def _move(root: Path, quarantine: Quarantine, path: Path) -> None:
+    if not (path.exists() or path.is_symlink()):
+        return
+    quarantine.move(path)
+    folder = path.parent
+    if folder not in (root, root / RUNS) and folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()

@@ -14,7 +14,12 @@ A row that cannot be converted to its table's schema (an int too big for its col
 a string goes) never costs the other rows: the batch is retried row by row, the good rows are
 written, and each bad row is listed in :attr:`StoreWriter.rejected` with its reason. A rejected
 caption is stored as a failure (reason ``store_write``, the answer JSON as raw text), so its
-answer is not lost. An ``OSError`` (disk full) is not a row problem and is raised.
+answer is not lost. An ``OSError`` is not a row problem and is raised; a full disk is a
+:class:`StoreError` naming the store, and the rows of the part that could not be written stay
+buffered for the next flush (``diskio.py``).
+
+Every part is stamped with the store's id (``meta.py``), and a writer holds the store lock shared
+for its life (``locks.py``): ``store compact`` and ``--repair`` do not run meanwhile.
 
 A caption whose id is already in the store (or in this writer) is dropped: writing the same caption
 twice is a no-op.
@@ -23,7 +28,6 @@ twice is a no-op.
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -33,35 +37,34 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from poutine_label.store.layout import TABLES, TMP_SUFFIX, part_path
+from poutine_label.store.diskio import write_atomic
+from poutine_label.store.layout import STORE_ID_KEY, TABLES, TMP_SUFFIX, part_path
+from poutine_label.store.locks import release_lock, take_writer_lock
+from poutine_label.store.meta import ensure_store_id, read_meta
 from poutine_label.store.tables import FAILURES, REASON_STORE_WRITE, SCHEMAS
 
 # Conversion errors of a row's values (ArrowInvalid is a ValueError, ArrowTypeError a TypeError).
 _ROW_ERRORS = (pa.ArrowException, OverflowError, TypeError, ValueError)
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_part_atomic(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    with open(tmp, "wb") as fh:
-        pq.write_table(table, fh, compression="zstd")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+def write_part_atomic(
+    path: Path, table: pa.Table, *, root: Path | None = None, store_id: str | None = None
+) -> None:
+    """Write a part via a fsynced temporary, stamped with ``store_id``; a full disk is a StoreError
+    naming the store (``root``) and leaves no temporary."""
+    root = root or path.parent.parent.parent
+    if store_id is not None:
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), STORE_ID_KEY: store_id.encode()}
+        )
+    write_atomic(
+        root,
+        path,
+        lambda fh: pq.write_table(table, fh, compression="zstd"),
+        kept="the rows of this part are kept in memory and written at the next flush; "
+        "stopped, the run resumes where it stopped",
+        tmp=path.with_name(path.name + TMP_SUFFIX),
+    )
 
 
 @dataclass(frozen=True)
@@ -119,9 +122,12 @@ class StoreWriter:
         known_ids: set[str] | None = None,
         flush_rows: int = 256,
         flush_seconds: float = 30.0,
+        store_id: str | None = None,
     ) -> None:
         self.root = Path(root)
         self.run_id = run_id
+        self.store_id = store_id or ensure_store_id(self.root, read_meta(self.root))
+        self._lock = take_writer_lock(self.root)  # compaction waits for it (locks.py)
         self.flush_rows = flush_rows
         self.flush_seconds = flush_seconds
         self._known = known_ids if known_ids is not None else set()
@@ -194,7 +200,7 @@ class StoreWriter:
             arrow = self._to_arrow(table, rows)
             if arrow.num_rows:
                 path = part_path(self.root, table, self.run_id, self._seq[table])
-                write_part_atomic(path, arrow)
+                write_part_atomic(path, arrow, root=self.root, store_id=self.store_id)
                 self._seq[table] += 1
                 self.written[table] += arrow.num_rows
                 written.append(path)
@@ -232,4 +238,9 @@ class StoreWriter:
             self._buffers["failures"].append(failure_of_caption(row, reason))
 
     def close(self) -> None:
-        self.flush()
+        """Flush what is buffered and release the store lock (also when the flush fails)."""
+        try:
+            self.flush()
+        finally:
+            release_lock(self._lock)
+            self._lock = None
