@@ -342,9 +342,9 @@ def test_sql_gets_a_private_temp_directory_and_keeps_reading_the_store(runner, s
         result = invoke(runner, "sql", query, "--store", store, "--format", "json")
         assert result.exit_code == 0, result.output
         assert json.loads(result.stdout) == [{"n": expected}]
-    # the link among the run records is left off the allow-list: the runs view says so
+    # the link among the run records is left out of the views, unread (store/integrity.py)
     result = invoke(runner, "sql", "SELECT run_id FROM runs", "--store", store)
-    assert result.exit_code == 1 and SECRET not in result.output
+    assert result.exit_code == 0 and SECRET not in result.output
 
 
 class _Collect(HTMLParser):

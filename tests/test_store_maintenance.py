@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from poutine_label.cli.main import app
 from poutine_label.errors import StoreError
-from poutine_label.store import CaptionStore, layout, migrations
+from poutine_label.store import CaptionStore, compaction, layout, migrations
 from poutine_label.store import maintenance as maint
 
 
@@ -42,37 +42,75 @@ def test_compact_merges_parts_without_changing_content(tmp_path):
     assert not list(store.root.rglob("*.tmp")) and not list(store.root.glob("compaction-*.json"))
 
 
-def test_a_crash_after_the_journal_is_finished_by_recovery(tmp_path, monkeypatch):
+class Crash(Exception):
+    pass
+
+
+def crash_at(monkeypatch, step: str) -> None:
+    def crash(name):
+        if name == step:
+            raise Crash(name)
+
+    monkeypatch.setattr(compaction, "_step", crash)
+
+
+def test_a_new_part_that_fails_verification_is_rolled_back_into_the_quarantine(tmp_path, monkeypatch):
     store = small_parts_store(tmp_path)
     before = content(store)
-    original = maint._finish
-
-    def crash(root, journal):
-        raise OSError("power cut")
-
-    monkeypatch.setattr(maint, "_finish", crash)
-    with pytest.raises(OSError, match="power cut"):
+    crash_at(monkeypatch, "journal_written")
+    with pytest.raises(Crash):
         maint.compact(store.root, target_rows=20)
-    monkeypatch.setattr(maint, "_finish", original)
-    assert list(store.root.glob("compaction-*.json"))
-    assert content(CaptionStore.open(store.root)) == before  # old parts still the truth
-    assert maint.recover(store.root) == 1
+    monkeypatch.undo()
+    (journal_path,) = store.root.glob("compaction-*.json")
+    journal = json.loads(journal_path.read_text())
+    assert journal["phase"] == "prepared" and journal["rows"] == 50
+    assert len(journal["new"]) == 3 and sum(n["rows"] for n in journal["new"]) == 50
+    assert all(n["ids_hash"].startswith("sum-b2:") for n in journal["new"])
+    damaged = store.root / (journal["new"][1]["path"] + ".tmp")
+    table = pq.read_table(damaged)
+    pq.write_table(table.slice(1), damaged)  # a readable part that lost a row
+    assert content(CaptionStore.open(store.root)) == before  # prepared: the old parts are the truth
+    repaired = maint.repair(store.root)
+    assert repaired["journals_rolled_back"] == 1 and repaired["journals_finished"] == 0
+    assert len(repaired["quarantined_temporaries"]) == 3  # the new parts, kept, not deleted
     assert content(CaptionStore.open(store.root)) == before
-    assert len(store.parts("captions")) == 3 and not list(store.root.rglob("*.tmp"))
+    assert len(store.parts("captions")) == 18 and maint.check(store.root)["ok"]
 
 
-def test_a_crash_before_the_journal_leaves_only_orphans_that_recovery_deletes(tmp_path, monkeypatch):
+def test_a_committed_compaction_whose_new_part_is_gone_keeps_the_old_parts(tmp_path, monkeypatch):
+    store = small_parts_store(tmp_path)
+    crash_at(monkeypatch, "committed")
+    with pytest.raises(Crash):
+        maint.compact(store.root, target_rows=20)
+    monkeypatch.undo()
+    journal = json.loads(next(store.root.glob("compaction-*.json")).read_text())
+    (store.root / journal["new"][0]["path"]).unlink()  # lost from outside
+    repaired = maint.repair(store.root)
+    assert "is missing" in repaired["journals_unresolved"][0]
+    assert all((store.root / rel).is_file() for rel in journal["old"])  # nothing deleted on a guess
+    report = maint.check(store.root)
+    assert not report["ok"] and report["journal_phases"][0]["phase"] == "committed"
+    with pytest.raises(StoreError, match="cannot be finished"):
+        maint.compact(store.root)
+
+
+def test_a_journal_of_an_older_version_is_finished_once_its_old_parts_went(tmp_path):
     store = small_parts_store(tmp_path)
     before = content(store)
-    monkeypatch.setattr(
-        maint, "_write_journal", lambda root, journal: (_ for _ in ()).throw(OSError("crash"))
-    )
-    with pytest.raises(OSError):
-        maint.compact(store.root, target_rows=20)
-    assert list(store.root.rglob("compact-*/*.tmp"))
-    assert content(CaptionStore.open(store.root)) == before
-    maint.recover(store.root)
-    assert not list(store.root.rglob("*.tmp")) and len(store.parts("captions")) == 18
+    old = store.parts("captions")
+    folder = store.root / "captions" / "compact-old"
+    folder.mkdir()
+    pq.write_table(pq.ParquetDataset([str(p) for p in old]).read(), folder / "part-000000.parquet")
+    journal = {"id": "old", "table": "captions", "new": ["captions/compact-old/part-000000.parquet"]}
+    journal["old"] = [str(p.relative_to(store.root)) for p in old]
+    (store.root / "compaction-old.json").write_text(json.dumps(journal))
+    assert content(CaptionStore.open(store.root)) == before  # every old part there: they are the truth
+    old[0].unlink()  # the old version died while deleting
+    assert content(CaptionStore.open(store.root)) == before  # now the new part is
+    assert maint.repair(store.root)["journals_finished"] == 1
+    assert content(CaptionStore.open(store.root)) == before and store.parts("captions") == [
+        folder / "part-000000.parquet"
+    ]
 
 
 def test_store_cli_compact_and_check(tmp_path, monkeypatch):
