@@ -7,7 +7,9 @@
 ...     ...
 
 Views (each a snapshot of the parts present when ``connect`` is called; a part whose schema is not
-its table's, or a broken run record, is refused with a :class:`StoreError`, see ``integrity.py``):
+its table's, or a broken run record, is refused with a :class:`StoreError`, see ``integrity.py``;
+foreign and linked parts, and the side of a pending compaction that is not the truth, are left
+out: :attr:`CaptionStore.left_out`, and a :class:`StoreWarning` for the first two):
 
 * ``captions``: one row per caption id (a caption written twice, by two shards, say, shows once);
 * ``failures``: the latest failure of each caption id that has no caption;

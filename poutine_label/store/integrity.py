@@ -25,8 +25,8 @@ A run record (``runs/<run_id>.json``) is broken when it is not a JSON object or 
 Temporaries (``*.tmp``) are files a writer renames into place once complete; one left behind is
 garbage from a killed writer. A writer rewrites its temporary from start to end within seconds,
 so one untouched for :data:`STALE_TMP_S` belongs to no live writer: ``store check`` reports those
-as not ok, and ``store check --repair`` and the next ``run`` delete them. ``store compact`` (run
-when no job writes) deletes every temporary outside its own compaction folders.
+as not ok, ``store check --repair`` quarantines them and the next ``run`` (and ``store compact``)
+deletes them. A compaction's own temporaries are ``compaction.recover``'s.
 """
 
 from __future__ import annotations
@@ -290,11 +290,6 @@ def part_listing(
 def known_run_ids(root: Path) -> set[str]:
     """The run ids with a record file in this store (as named by their files)."""
     return {path.stem for path in run_record_files(root) if linked_entry(root, path) is None}
-
-
-def good_parts(root: Path, table: str, store_id: str | None = None) -> list[Path]:
-    """The table's parts readers use, or a StoreError naming the first bad one."""
-    return part_listing(root, table, store_id, known_run_ids(root)).parts
 
 
 def _load_run_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:

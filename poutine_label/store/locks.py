@@ -20,6 +20,11 @@ process holds its lock is a dead run (:func:`dead_runs`), which :func:`mark_cras
 ``crashed``. The lock files stay (a few hundred bytes each); deleting them while no run is
 writing is harmless.
 
+Besides, every :class:`~poutine_label.store.writer.StoreWriter` holds ``STORE/locks/store.lock``
+shared for its life, and ``store compact`` and ``store check --repair`` hold it exclusive
+(:func:`maintenance_lock`, which also refuses while a record says ``running`` and its run is not
+dead): maintenance never moves a part from under a writer, and no writer starts while it runs.
+
 On a shared file system ``flock`` is only as good as the file system makes it: NFSv4, GPFS and
 Lustre mounted with ``-o flock`` lock across nodes; Lustre's ``localflock`` locks per node only;
 where ``flock`` fails (Lustre's default ``noflock``), a run warns and goes on unlocked, and its
