@@ -8,7 +8,7 @@
     tmp_synced       all fsynced, re-read and verified: rows and ids hash equal what was read
     journal_written  compaction-<id>.json: new parts (rows, ids hash each), old parts, "prepared"
     renamed          each new part renamed into place (then the folder fsynced)
-    verified         every new part re-read under its final name and checked against the journal
+    verified         every new part checked under its final name (size and footer's row count)
     committed        the journal's phase becomes "committed"
     old_deleted      each old part deleted
     journal_removed  the journal deleted: done
@@ -65,6 +65,7 @@ KEY_COLUMNS = {
     "checks": ("caption_id", "audit_id", "rule", "audited_at"),
 }
 _MOD = 2**128
+_NULL, _SEPARATOR = "\x00", "\x1f"  # a key column's null, and what joins a row's key columns
 REPAIR_HINT = "run `poutine-label store check --repair --store {root}` to quarantine them, then compact"
 
 
@@ -83,10 +84,13 @@ class IdsHash:
         columns = []
         for name in KEY_COLUMNS[table]:
             column = data.column(name) if name in data.schema.names else pa.nulls(data.num_rows)
-            columns.append(pc.cast(column, pa.string()).to_pylist())
-        for row in zip(*columns, strict=True):
-            digest = hashlib.blake2b(json.dumps(row).encode("utf-8"), digest_size=16).digest()
-            self.total = (self.total + int.from_bytes(digest, "big")) % _MOD
+            columns.append(pc.fill_null(pc.cast(column, pa.string()), _NULL))
+        keys = pc.binary_join_element_wise(*columns, _SEPARATOR).to_pylist() if data.num_rows else []
+        total = self.total
+        blake2b, from_bytes = hashlib.blake2b, int.from_bytes
+        for key in keys:
+            total += from_bytes(blake2b(key.encode("utf-8"), digest_size=16).digest(), "big")
+        self.total = total % _MOD
         self.rows += data.num_rows
 
     @property
@@ -145,6 +149,19 @@ def _verify(root: Path, journal: Journal, *, allow_tmp: bool) -> str | None:
         total += digest.rows
     if journal.rows is not None and total != journal.rows:
         return f"the new parts hold {total} rows, the old ones {journal.rows}"
+    return None
+
+
+def _verify_renamed(root: Path, journal: Journal, sizes: list[int]) -> str | None:
+    """Why the renamed new parts are not the verified temporaries (a rename keeps the content:
+    their sizes and footers' row counts are checked, not their data again)."""
+    for part, size in zip(journal.new, sizes, strict=True):
+        final = root / part.path
+        try:
+            if final.stat().st_size != size or part_rows(final) != part.rows:
+                return f"new part {part.path} changed while it was renamed"
+        except (OSError, pa.ArrowException) as exc:
+            return f"new part {part.path} is unreadable: {' '.join(str(exc).split())}"
     return None
 
 
@@ -343,8 +360,9 @@ def compact_table(
         folder.rmdir()
         raise
     _step("journal_written")
+    sizes = [tmp.stat().st_size for tmp in tmps]
     _rename_temporaries(root, journal)
-    problem = _verify(root, journal, allow_tmp=False)
+    problem = _verify_renamed(root, journal, sizes)
     if problem is not None:
         _quarantine_new(root, journal, quarantine)
         journal.path.unlink()
