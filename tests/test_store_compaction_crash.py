@@ -90,6 +90,13 @@ def snapshot(root: Path) -> dict:
     return seen
 
 
+def summary(root: Path) -> dict:
+    """``inspect summary --format json`` (counts, rates, the audit's judged checks per rule)."""
+    out = CliRunner().invoke(app, ["inspect", "summary", "--store", str(root), "--format", "json"])
+    assert out.exit_code == 0, out.output
+    return json.loads(out.stdout)
+
+
 @pytest.fixture(scope="module")
 def template(tmp_path_factory):
     root = tmp_path_factory.mktemp("compaction") / "store"
@@ -128,6 +135,8 @@ def test_a_compaction_killed_at_any_step_loses_nothing_and_counts_nothing_twice(
     shutil.copytree(template, root)
     before = snapshot(root)
     assert before["captions"] == 200 and before["failure_log"] == 20 and before["checks"] == 300
+    summary_before = summary(root)
+    assert summary_before["captions"] == 200 and summary_before["audit"]["audited"] == 50
     nth = 1 if which == "first" else step_counts[step]
     child = subprocess.run(
         [sys.executable, "-c", CHILD, str(root), step, str(nth)],
@@ -139,15 +148,13 @@ def test_a_compaction_killed_at_any_step_loses_nothing_and_counts_nothing_twice(
     assert child.returncode == CRASHED, child.stderr
 
     assert snapshot(root) == before  # a plain read, the compaction still pending
-    summary = CliRunner().invoke(app, ["inspect", "summary", "--store", str(root), "--format", "json"])
-    assert summary.exit_code == 0, summary.output
-    assert json.loads(summary.stdout)["captions"] == 200
+    assert summary(root) == summary_before
 
     repaired = CliRunner().invoke(app, ["store", "check", "--repair", "--store", str(root)])
     assert repaired.exit_code == 0, repaired.output
     report = json.loads(repaired.stdout)
     assert report["ok"] and not report["repaired"]["journals_unresolved"]
-    assert snapshot(root) == before
+    assert snapshot(root) == before and summary(root) == summary_before
     quarantined = [p for p in (root / "quarantine").rglob("*.parquet*") if p.is_file()]
     for path in quarantined:  # only copies of rows the store still has
         assert "compact-" in str(path)
