@@ -7,14 +7,13 @@ upgrade resumes where it stopped. Format version 1 is the first; nothing to migr
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING
 
 from poutine_label.errors import StoreError
-from poutine_label.store.layout import FORMAT_FILE, FORMAT_VERSION
+from poutine_label.store.layout import FORMAT_VERSION
+from poutine_label.store.meta import write_meta
 
 if TYPE_CHECKING:
     from poutine_label.store import CaptionStore
@@ -41,7 +40,4 @@ def migrate(store: CaptionStore, from_version: int) -> None:
                 "applied_at": datetime.now(UTC).isoformat(timespec="seconds"),
             }
         )
-        path = store.root / FORMAT_FILE
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(store.meta, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        write_meta(store.root, store.meta)
