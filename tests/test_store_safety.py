@@ -88,10 +88,20 @@ def test_compact_and_repair_refuse_while_a_run_writes_naming_it(live_run, runner
         assert f"pid {child.pid}" in out.stderr and "--wait" in out.stderr
     assert temporary.read_bytes() == b"being written"  # the run's half-written part is untouched
     assert len(store.parts("captions")) == 3
+    waited: dict = {}
+    waiting = threading.Thread(
+        target=lambda: waited.update(
+            out=runner.invoke(app, ["store", "compact", "--wait", "--store", str(store.root)])
+        )
+    )
+    waiting.start()
+    time.sleep(1.5)
+    assert waiting.is_alive()  # --wait: it waits for the run
     child.stdin.close()
     assert child.wait(timeout=30) == 0  # the run ends (its record says running: it died, for the store)
-    report = maint.compact(store.root)
-    assert report.tables["captions"]["parts_after"] == 1
+    waiting.join(timeout=60)
+    assert waited["out"].exit_code == 0, waited["out"].output
+    assert json.loads(waited["out"].stdout)["tables"]["captions"]["parts_after"] == 1
     assert CaptionStore.open(store.root).count("captions") == 3
 
 
@@ -113,6 +123,17 @@ def test_a_writer_does_not_start_while_compaction_holds_the_store(tmp_path):
             store.writer("late")
         assert "re-run" in (info.value.hint or "")
     store.writer("late").close()
+
+
+def test_a_run_refuses_to_start_while_the_store_is_compacted(demo_dataset, tmp_path, runner, scripted_engine):
+    store = CaptionStore.create(tmp_path / "s")
+    args = ["run", "-d", "frames-jsonl", "--root", str(demo_dataset.root), "--engine", "scripted"]
+    args += ["--model", "scripted-model", "--workers", "0", "--store", str(store.root)]
+    with maintenance_lock(store.root, "compact"):
+        out = runner.invoke(app, args)
+    assert "`store compact`" in one_line_store_error(out) and not scripted_engine.CALLS
+    assert not list((store.root / "runs").iterdir())  # refused before it wrote anything
+    assert runner.invoke(app, args).exit_code == 0
 
 
 def test_a_live_run_lock_alone_blocks_compaction(tmp_path):
