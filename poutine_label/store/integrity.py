@@ -128,6 +128,7 @@ def _judge(path: Path, stat_key: tuple[str, int, int], expected: pa.Schema) -> s
         with pq.ParquetFile(path) as file:
             schema, rows = file.schema_arrow, file.metadata.num_rows
             stamp = (file.metadata.metadata or {}).get(STORE_ID_KEY)
+            run_ids = _run_ids_from_statistics(file.metadata) if stamp is None else None
     except (OSError, pa.ArrowException) as exc:
         return f"unreadable:{' '.join(str(exc).split())}"
     problem = schema_problem(schema, expected)
@@ -135,7 +136,30 @@ def _judge(path: Path, stat_key: tuple[str, int, int], expected: pa.Schema) -> s
         return f"schema:{problem}"
     _rows[stat_key] = rows
     _stamps[stat_key] = stamp.decode("utf-8", "replace") if stamp is not None else None
+    if run_ids is not None:
+        _run_ids[stat_key] = run_ids
     return None
+
+
+def _run_ids_from_statistics(metadata: pq.FileMetaData) -> frozenset[str] | None:
+    """The one run id of a part whose footer statistics say every row has it (None: read the column).
+
+    A part written by one run (all parts before compaction) is told from its footer alone.
+    """
+    if metadata.num_row_groups == 0:
+        return frozenset()
+    first = metadata.row_group(0)
+    leaves = [first.column(i).path_in_schema for i in range(first.num_columns)]
+    if "run_id" not in leaves:
+        return frozenset()
+    index = leaves.index("run_id")
+    found: set[str] = set()
+    for group in range(metadata.num_row_groups):
+        stats = metadata.row_group(group).column(index).statistics
+        if stats is None or not stats.has_min_max or stats.min != stats.max:
+            return None
+        found.add(stats.min.decode() if isinstance(stats.min, bytes) else str(stats.min))
+    return frozenset(found) if len(found) == 1 else None
 
 
 def _stat_key(path: Path) -> tuple[str, int, int]:
