@@ -113,6 +113,17 @@ def test_a_journal_of_an_older_version_is_finished_once_its_old_parts_went(tmp_p
     ]
 
 
+def test_a_damaged_journal_stops_readers_and_repair_leaves_it_for_a_look_by_hand(tmp_path):
+    store = small_parts_store(tmp_path)
+    (store.root / "compaction-x.json").write_text('{"id": "x", "table": "captions", "new": [')
+    with pytest.raises(StoreError, match=r"compaction-x\.json: unreadable compaction journal"):
+        CaptionStore.open(store.root).connect()
+    assert "unreadable compaction journal" in maint.repair(store.root)["journals_unresolved"][0]
+    report = maint.check(store.root)
+    assert not report["ok"] and report["journal_phases"][0]["phase"] is None
+    assert len(store.parts("captions")) == 18  # nothing moved on a guess
+
+
 def test_store_cli_compact_and_check(tmp_path, monkeypatch):
     monkeypatch.setenv("NO_COLOR", "1")
     store = small_parts_store(tmp_path)

@@ -370,8 +370,8 @@ def _busy_message(root: Path, command: str, runs: list[str]) -> StoreError:
         what = "a writer (`inspect audit`, or a run starting) holds this store's lock"
     return StoreError(
         f"{root}: {what}; `store {command}` does not run meanwhile",
-        hint="wait for it to finish, or pass --wait; if that run is dead, `store check` names it "
-        "once its lock is free",
+        hint="wait for it to finish, or pass --wait (a run that died frees its lock at once: "
+        "`store check` then lists it among the dead runs)",
     )
 
 
