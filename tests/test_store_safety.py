@@ -198,6 +198,9 @@ def test_links_in_the_store_are_left_out_and_their_targets_untouched(tmp_path, r
     outside = two_part_store(tmp_path / "outside", run="x")
     (store.root / "captions" / "evil").symlink_to(outside.root / "captions" / "x", target_is_directory=True)
     (store.root / "captions" / "r1" / "part-000009.parquet").symlink_to(store.parts("captions")[0])
+    stale = outside.root / "captions" / "x" / "part-000007.parquet.tmp"  # not the store's to clean
+    stale.write_bytes(b"theirs")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
     opened = CaptionStore.open(store.root)
     with pytest.warns(StoreWarning, match="symbolic link"):
         assert opened.count("captions") == 2
@@ -222,6 +225,7 @@ def test_links_in_the_store_are_left_out_and_their_targets_untouched(tmp_path, r
     ]
     assert maint.repair(store.root)["quarantined"] == ["captions/evil", "captions/r1/part-000009.parquet"]
     assert CaptionStore.open(outside.root).count("captions") == 2  # the link moved, not what it named
+    assert stale.read_bytes() == b"theirs"
     assert maint.check(store.root)["ok"] and CaptionStore.open(store.root).count("captions") == 2
 
 

@@ -384,8 +384,12 @@ def good_run_files(root: Path) -> list[Path]:
 
 
 def temporaries(root: Path) -> list[Path]:
-    """Every ``*.tmp`` file of the store, outside the quarantine."""
-    return sorted(p for p in root.rglob(f"*{TMP_SUFFIX}") if QUARANTINE not in p.relative_to(root).parts)
+    """Every ``*.tmp`` file of the store, outside the quarantine (none reached through a link)."""
+    return sorted(
+        p
+        for p in root.rglob(f"*{TMP_SUFFIX}")
+        if QUARANTINE not in p.relative_to(root).parts and linked_entry(root, p) is None
+    )
 
 
 def is_stale(path: Path, now: float | None = None) -> bool:
