@@ -204,18 +204,19 @@ def test_links_in_the_store_are_left_out_and_their_targets_untouched(tmp_path, r
     opened = CaptionStore.open(store.root)
     with pytest.warns(StoreWarning, match="symbolic link"):
         assert opened.count("captions") == 2
-    query = runner.invoke(
-        app,
-        [
-            "inspect",
-            "sql",
-            "SELECT count(*) AS n FROM captions",
-            "--store",
-            str(store.root),
-            "--format",
-            "json",
-        ],
-    )
+    with pytest.warns(StoreWarning):  # the CLI says so too
+        query = runner.invoke(
+            app,
+            [
+                "inspect",
+                "sql",
+                "SELECT count(*) AS n FROM captions",
+                "--store",
+                str(store.root),
+                "--format",
+                "json",
+            ],
+        )
     assert query.exit_code == 0, query.output
     assert json.loads(query.stdout) == [{"n": 2}]
     report = maint.check(store.root)
