@@ -10,7 +10,9 @@ Exit codes (documented in the README):
 2     command-line usage error (Click's own code)
 3     the caption store is missing, corrupt or of another format version, or another run writes the same frames
 4     the engine failed; every finished caption is stored and a re-run resumes
+129   stopped by SIGHUP (drained as for Ctrl-C); every finished caption is stored and a re-run resumes
 130   interrupted (Ctrl-C); every finished caption is stored and a re-run resumes
+143   stopped by SIGTERM (``scancel``, preemption, Kubernetes; drained as for Ctrl-C), likewise
 ====  ==========================================================================
 """
 
@@ -36,7 +38,16 @@ EXIT_ERROR = 1
 EXIT_USAGE = 2
 EXIT_STORE = 3
 EXIT_ENGINE = 4
-EXIT_INTERRUPTED = 130
+EXIT_HANGUP = 129  # 128 + SIGHUP, as a shell reports a process its signal ended
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+_EXIT_BY_SIGNAL = {"SIGHUP": EXIT_HANGUP, "SIGINT": EXIT_INTERRUPTED, "SIGTERM": EXIT_TERMINATED}
+
+
+def interrupted_exit_code(stopped_by: str | None) -> int:
+    """The exit code of a run stopped by the signal named ``stopped_by`` (None: Ctrl-C's)."""
+    return _EXIT_BY_SIGNAL.get(stopped_by or "SIGINT", EXIT_INTERRUPTED)
+
 
 STORE_READ_HINT = (
     "run `poutine-label store check --deep --store DIR`, then `--repair` to quarantine what is bad"

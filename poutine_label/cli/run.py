@@ -9,7 +9,7 @@ import typer
 
 from poutine_label.answers import RetryPolicy
 from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, sizes_summary, token_budget
-from poutine_label.cli.errors import EXIT_INTERRUPTED
+from poutine_label.cli.errors import interrupted_exit_code
 from poutine_label.cli.options import (
     CURRENT_FRONT_PIXELS_HELP,
     MAX_IMAGE_PIXELS_HELP,
@@ -25,6 +25,7 @@ from poutine_label.frames import Frame
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
 from poutine_label.pipeline import RunConfig, RunInterrupted, resolve_shard, run
 from poutine_label.pipeline.feeder import annotation_frames
+from poutine_label.pipeline.stopping import DEFAULT_GRACE_S
 from poutine_label.plugins import SamplingParams, open_reader
 from poutine_label.schemas import answer_token_budget
 
@@ -160,6 +161,15 @@ def run_command(
             "--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"
         ),
     ] = None,
+    grace_s: Annotated[
+        float,
+        typer.Option(
+            "--grace-s",
+            min=0.0,
+            help="after Ctrl-C, SIGTERM or SIGHUP, answer what is in flight for at most this long, "
+            "then write and exit (a second signal: at once)",
+        ),
+    ] = DEFAULT_GRACE_S,
     flush_rows: Annotated[int, typer.Option("--flush-rows", min=1, help="write a part every N rows")] = 256,
     flush_seconds: Annotated[
         float, typer.Option("--flush-seconds", min=0.1, help="... or every T seconds")
@@ -234,6 +244,7 @@ def run_command(
         queue_size=queue_size,
         flush_rows=flush_rows,
         flush_seconds=flush_seconds,
+        grace_s=grace_s,
         executor=executor,
         ray_address=ray_address,
         engine_actors=engine_actors,
@@ -262,13 +273,21 @@ def run_command(
             highlight=False,
         )
     if interrupted:
+        by = f" by {report.stopped_by}" if report.stopped_by else ""
+        left = (
+            f" ({report.abandoned} requests in flight were not answered: their frames stay to do)"
+            if report.abandoned
+            else ""
+        )
         err.print(
-            "interrupted: finished captions are stored; re-run the same command to resume", markup=False
+            f"interrupted{by}: finished captions are stored{left}; re-run the same command to resume",
+            markup=False,
+            highlight=False,
         )
     if fmt is OutputFormat.json:
         emit_json(data)
         if interrupted:
-            raise typer.Exit(EXIT_INTERRUPTED)
+            raise typer.Exit(interrupted_exit_code(report.stopped_by))
         return
     rows = [[k, v] for k, v in data.items() if k not in ("issues", "not_stored", "error") and v is not None]
     stdout().print(table(f"run {report.run_id}", ["", "value"], rows))
@@ -284,7 +303,7 @@ def run_command(
     for line in report.not_stored[:20]:
         err.print(line, markup=False, highlight=False)
     if interrupted:
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(interrupted_exit_code(report.stopped_by))
 
 
 def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, estimate, fmt) -> None:

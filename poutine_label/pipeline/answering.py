@@ -68,6 +68,16 @@ class AnswerStream:
     def in_flight(self) -> int:
         return 0 if self.stream is None else self.stream.in_flight
 
+    def wait_for_room(self, stop: Callable[[], bool]) -> bool:
+        """Wait until one more request fits, writing what finishes meanwhile; False as soon as
+        ``stop()`` is true (a signal came while the engine was full: admit nothing more)."""
+        stream = self._open()
+        while stream.in_flight >= self.bound:
+            if stop():
+                return False
+            self._handle(stream.collect(WAIT_S))
+        return True
+
     def submit(self, job: Job) -> bool:
         """Start answering ``job``; False when a job of the same caption id is in flight already."""
         stream = self._open()
@@ -91,10 +101,16 @@ class AnswerStream:
         if self.stream is not None and self.stream.in_flight:
             self._handle(self.stream.collect(0))
 
-    def drain(self) -> None:
-        """Nothing more will be submitted: answer everything in flight (retries included)."""
+    def drain(self, remaining_s: Callable[[], float | None] = lambda: None) -> None:
+        """Nothing more will be submitted: answer everything in flight (retries included), for as
+        long as ``remaining_s()`` is None or positive (a stop's grace period); what is still in
+        flight then is left in :attr:`jobs` (not answered: a re-run asks it again)."""
         while self.stream is not None and self.stream.in_flight:
-            self._handle(self.stream.collect(WAIT_S, flush=True))
+            left = remaining_s()
+            if left is not None and left <= 0:
+                return
+            wait = WAIT_S if left is None else min(WAIT_S, left)
+            self._handle(self.stream.collect(wait, flush=True))
         self._check_engine(idle=True)
 
     def close(self) -> None:

@@ -7,7 +7,11 @@ is decoded once), prepares jobs (image decoding, resizing, prompt rendering) and
 one bounded queue. The engine in the main process takes jobs from the queue while the workers
 prepare the next ones: the GPU does not wait on the CPU, and memory stays bounded by the queue.
 
-Workers ignore SIGINT: the main process decides how to stop (drain, then terminate them).
+Workers ignore SIGINT, SIGTERM and SIGHUP: the main process decides how to stop (drain, then
+kill them), also when a whole process group is signalled (``scancel``, a terminal's Ctrl-C, a
+container's stop). The signals stay blocked from before a worker is started until it ignores them,
+so a worker that is still starting cannot die of one either (and the run, not a crashed worker,
+sees it).
 
 Workers die with the main process, however it dies (``kill -9`` included), so that no orphan
 holds a few hundred MB and the queue's semaphores (and multiprocessing's resource tracker, which
@@ -31,7 +35,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
@@ -49,6 +53,7 @@ from poutine_label.prompts import UnknownVariantError, load_prompt
 NO_FUTURE_REASON = "no ground-truth future trajectory (the annotation prompt needs one)"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 WATCHDOG_PERIOD_S = 1.0
+QUEUE_WAIT_S = 0.25  # how long the run waits on the workers' queue before it looks for a stop
 ORPHAN_EXIT_CODE = 3  # what a worker exits with when it finds its parent gone
 
 
@@ -255,9 +260,17 @@ def die_with_parent(parent: int, period_s: float = WATCHDOG_PERIOD_S) -> None:
     ).start()
 
 
+def _parent_signals() -> tuple[signal.Signals, ...]:
+    """The signals by which the run is stopped (it stops its workers itself)."""
+    return tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any, parent: int) -> None:
+    for sig in _parent_signals():
+        signal.signal(sig, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):  # blocked by the parent while it started us
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _parent_signals())
     die_with_parent(parent)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         for event in frame_events(spec, worker, workers):
             out.put(event)
@@ -276,7 +289,9 @@ class Feeder:
         self._procs: list[Any] = []
         self._queue: Any = None
 
-    def events(self) -> Iterator[Event]:
+    def events(self, until: Callable[[], bool] = lambda: False) -> Iterator[Event]:
+        """The events, until every worker is done, or ``until()`` is true while waiting on them
+        (the run is stopping: a worker that died meanwhile is not reported as a crash)."""
         if self.workers <= 0:
             yield from frame_events(self.spec)
             return
@@ -291,13 +306,16 @@ class Feeder:
             )
             for i in range(self.workers)
         ]
-        for proc in self._procs:
-            proc.start()
+        self._start_workers()
         running = set(range(self.workers))
         while running:
+            if until():
+                return
             try:
-                event = self._queue.get(timeout=1.0)
+                event = self._queue.get(timeout=QUEUE_WAIT_S)
             except queue_mod.Empty:
+                if until():
+                    return
                 dead = [
                     i
                     for i in running
@@ -314,10 +332,24 @@ class Feeder:
                 running.discard(event.worker)
             yield event
 
+    def _start_workers(self) -> None:
+        """Start the workers with the stop signals blocked (they ignore them before unblocking);
+        a signal that comes meanwhile waits, and reaches this process once they are started."""
+        blocked = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+        previous: set[int | signal.Signals] = set()
+        if blocked:
+            previous = signal.pthread_sigmask(signal.SIG_BLOCK, _parent_signals())
+        try:
+            for proc in self._procs:
+                proc.start()
+        finally:
+            if blocked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
     def close(self) -> None:
         for proc in self._procs:
             if proc.is_alive():
-                proc.terminate()
+                proc.kill()  # SIGTERM is ignored by the workers (see the module docstring)
         for proc in self._procs:
             proc.join(timeout=5)
         if self._queue is not None:

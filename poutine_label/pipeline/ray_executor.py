@@ -70,7 +70,8 @@ from poutine_label.pipeline.answering import AnswerStream
 from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent, SkippedEvent, frame_events
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import issue_row
-from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport, _StopSignal
+from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport
+from poutine_label.pipeline.stopping import StopSignals
 from poutine_label.store import CaptionStore
 from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks
@@ -496,7 +497,7 @@ class RayCaptionRun(CaptionRun):
         stop_path.parent.mkdir(parents=True, exist_ok=True)
         finished = threading.Event()
         try:
-            with _StopSignal() as stop:
+            with StopSignals(cfg.grace_s) as stop:
                 threading.Thread(
                     target=_mark_stop, args=(stop, stop_path, finished), daemon=True, name="ray-stop"
                 ).start()

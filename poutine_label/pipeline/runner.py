@@ -39,9 +39,7 @@ import contextlib
 import json
 import os
 import platform
-import signal
 import socket
-import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -72,6 +70,7 @@ from poutine_label.pipeline.feeder import (
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import Provenance, caption_row, failure_row, issue_row
 from poutine_label.pipeline.sharding import Shard
+from poutine_label.pipeline.stopping import DEFAULT_GRACE_S, StopSignals, signal_name
 from poutine_label.plugins import (
     Engine,
     EngineConfig,
@@ -121,6 +120,7 @@ class RunConfig:
     shard: Shard = field(default_factory=Shard)
     workers: int = 0
     queue_size: int = 64
+    grace_s: float | None = DEFAULT_GRACE_S  # after a stop signal, drain for at most this long
     # run --executor ray (pipeline/ray_executor.py); the local executor ignores these
     executor: str = "local"  # local | ray
     ray_address: str | None = None  # None: RAY_ADDRESS, else a running local cluster, else a new one
@@ -149,6 +149,7 @@ class RunConfig:
             "redo": sorted(self.redo),
             "shard": {"index": self.shard.index, "count": self.shard.count},
             "workers": self.workers,
+            "grace_s": self.grace_s,
             "executor": self.executor,
             **(
                 {
@@ -181,7 +182,9 @@ class RunReport:
     completion_tokens: int = 0
     image_tokens: int = 0
     elapsed_s: float = 0.0
+    abandoned: int = 0  # requests in flight when the run stopped at once (their frames stay to do)
     status: str = "running"  # running | completed | interrupted | failed (| crashed, set by others)
+    stopped_by: str | None = None  # the signal that interrupted the run (SIGINT, SIGTERM, SIGHUP)
     error: str | None = None
     issues: list[str] = field(default_factory=list)
     not_stored: list[str] = field(default_factory=list)  # one line per rejected row
@@ -205,28 +208,6 @@ def package_versions() -> dict[str, str]:
         with contextlib.suppress(metadata.PackageNotFoundError):
             versions[name] = metadata.version(name)
     return versions
-
-
-class _StopSignal:
-    """First SIGINT asks to stop after the chunk in flight; the second raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous: Any = None
-
-    def __enter__(self) -> _StopSignal:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __exit__(self, *exc: object) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
 
 
 class CaptionRun:
@@ -408,72 +389,86 @@ class CaptionRun:
             workers=0 if cfg.limit is not None else cfg.workers,
             queue_size=cfg.queue_size,
         )
-        answering = AnswerStream(
-            self._engine_for_run,
-            max_in_flight=cfg.max_in_flight,
-            retry=cfg.retry,
-            sampling=cfg.sampling,
-            schema=self.schema,
-            on_answer=lambda job, answer: self._write_answer(job, answer, writer),
-        )
-        try:
-            with _StopSignal() as stop:
-                for event in feeder.events():
-                    if isinstance(event, IssueEvent):
-                        issue = event.issue
-                        self.report.bad_input += 1
-                        self.report.issues.append(str(issue))
-                        if cfg.strict:
-                            raise DatasetError(
-                                issue.file, issue.record, issue.reason, hint="drop --strict to skip bad input"
-                            )
-                        writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
-                    elif isinstance(event, CrashEvent):
-                        raise FeederError(event.worker, event.text)
-                    elif isinstance(event, SkippedEvent):
-                        self.report.frames_seen += 1
-                        self.report.skipped += 1
-                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
-                    elif isinstance(event, DoneEvent):
-                        self.report.frames_seen += 1
-                        self.report.already_done += 1
-                    elif isinstance(event, JobEvent):
-                        if cfg.limit is not None and self.report.submitted >= cfg.limit:
-                            break
-                        self.report.frames_seen += 1
-                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
-                        if answering.submit(event.job):
-                            self.report.submitted += 1
-                        else:  # the same caption id is in flight (a frame listed twice)
-                            self.report.duplicates += 1
-                    answering.poll()
-                    if stop.requested:
-                        break
-                    if not isinstance(event, JobEvent):
-                        self._notify()
-                # Ctrl-C (once) or the end of the frames: nothing new is admitted, what is in
-                # flight is answered and written.
-                answering.drain()
+        with StopSignals(cfg.grace_s) as stop:
+            answering = AnswerStream(
+                self._engine_for_run,
+                max_in_flight=cfg.max_in_flight,
+                retry=cfg.retry,
+                sampling=cfg.sampling,
+                schema=self.schema,
+                # a stop-at-once waits for the end of the answer being written (row and counts)
+                on_answer=lambda job, answer: stop.call_shielded(self._write_answer, job, answer, writer),
+            )
+            try:
+                self._feed(feeder, answering, writer, stop)
+                # A stop signal (once) or the end of the frames: nothing new is admitted, what is
+                # in flight is answered and written (for at most the grace period after a signal).
+                answering.drain(stop.remaining_s)
                 self.report.status = "interrupted" if stop.requested else "completed"
-        except KeyboardInterrupt:
-            self.report.status = "interrupted"
-            raise
-        except Exception as exc:
-            self.report.status = "failed"
-            self.report.error = str(exc) if isinstance(exc, EngineError) else f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            answering.close()
-            feeder.close()
-            writer.close()
-            self._count_rejected(writer)
-            if self._engine is not None:
-                self._engine.close()
-            self._notify()
-            store.write_run(self._run_record(started_at))
+            except KeyboardInterrupt:  # a second signal, the grace period over, or Ctrl-C elsewhere
+                self.report.status = "interrupted"
+            except Exception as exc:
+                self.report.status = "failed"
+                self.report.error = (
+                    str(exc) if isinstance(exc, EngineError) else f"{type(exc).__name__}: {exc}"
+                )
+                raise
+            finally:
+                stop.disarm()  # nothing interrupts the flush
+                self.report.abandoned = len(answering.jobs)  # in flight, never answered: still to do
+                if stop.requested:
+                    self.report.stopped_by = signal_name(stop.signum)
+                answering.close()
+                feeder.close()
+                writer.close()
+                self._count_rejected(writer)
+                if self._engine is not None:
+                    self._engine.close()
+                self._notify()
+                store.write_run(self._run_record(started_at))
         if self.report.status == "interrupted":
-            raise RunInterrupted(self.report)
+            raise RunInterrupted(self.report, stop.signum)
         return self.report
+
+    def _feed(self, feeder: Feeder, answering: AnswerStream, writer: StoreWriter, stop: StopSignals) -> None:
+        """Admit the feeder's frames into the engine until they end or a stop is requested."""
+        cfg = self.config
+        for event in feeder.events(until=lambda: stop.requested):
+            if isinstance(event, IssueEvent):
+                issue = event.issue
+                self.report.bad_input += 1
+                self.report.issues.append(str(issue))
+                if cfg.strict:
+                    raise DatasetError(
+                        issue.file, issue.record, issue.reason, hint="drop --strict to skip bad input"
+                    )
+                writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
+            elif isinstance(event, CrashEvent):
+                raise FeederError(event.worker, event.text)
+            elif isinstance(event, SkippedEvent):
+                self.report.frames_seen += 1
+                self.report.skipped += 1
+                writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+            elif isinstance(event, DoneEvent):
+                self.report.frames_seen += 1
+                self.report.already_done += 1
+            elif isinstance(event, JobEvent):
+                if cfg.limit is not None and self.report.submitted >= cfg.limit:
+                    break
+                # A full engine is waited on here: a signal meanwhile admits nothing more.
+                if not answering.wait_for_room(lambda: stop.requested):
+                    break
+                self.report.frames_seen += 1
+                writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+                if answering.submit(event.job):
+                    self.report.submitted += 1
+                else:  # the same caption id is in flight (a frame listed twice)
+                    self.report.duplicates += 1
+            answering.poll()
+            if stop.requested:
+                break
+            if not isinstance(event, JobEvent):
+                self._notify()
 
 
 class FeederError(PoutineError):
@@ -490,11 +485,13 @@ class FeederError(PoutineError):
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Raised after a drained stop (first Ctrl-C); carries the report of what was done."""
+    """Raised after a run stopped on a signal (drained, or at once); carries the report of what
+    was done and the first signal (``signum``; None for a KeyboardInterrupt raised otherwise)."""
 
-    def __init__(self, report: RunReport) -> None:
+    def __init__(self, report: RunReport, signum: int | None = None) -> None:
         super().__init__("interrupted")
         self.report = report
+        self.signum = signum
 
 
 def check_plugin_options(config: RunConfig) -> None:
