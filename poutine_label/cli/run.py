@@ -161,6 +161,14 @@ def run_command(
             "--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"
         ),
     ] = None,
+    cpus_per_actor: Annotated[
+        float | None,
+        typer.Option(
+            "--cpus-per-actor",
+            min=0.0,
+            help="ray: CPUs each engine actor reserves (default 1; the reader tasks get what is left)",
+        ),
+    ] = None,
     grace_s: Annotated[
         float,
         typer.Option(
@@ -251,6 +259,7 @@ def run_command(
         ray_partitions=ray_partitions,
         ray_batch_size=ray_batch_size,
         gpus_per_actor=gpus_per_actor,
+        cpus_per_actor=cpus_per_actor,
     )
     if executor not in ("local", "ray"):
         raise ConfigError(f"--executor must be local or ray, got {executor!r}")

@@ -37,6 +37,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from multiprocessing import resource_tracker
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -338,6 +339,9 @@ class Feeder:
         blocked = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
         previous: set[int | signal.Signals] = set()
         if blocked:
+            # Starting multiprocessing's resource tracker unblocks SIGINT and SIGTERM afterwards:
+            # start it (when it is not running) before blocking them.
+            resource_tracker.ensure_running()
             previous = signal.pthread_sigmask(signal.SIG_BLOCK, _parent_signals())
         try:
             for proc in self._procs:

@@ -59,6 +59,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
+import duckdb
 from PIL import Image
 
 from poutine_label import errors
@@ -71,8 +72,8 @@ from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent,
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import issue_row
 from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport
-from poutine_label.pipeline.stopping import StopSignals
-from poutine_label.store import CaptionStore
+from poutine_label.pipeline.stopping import StopSignals, signal_name
+from poutine_label.store import CaptionStore, fetch_row
 from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks
 
@@ -80,6 +81,8 @@ __all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
 
 STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
 DEFAULT_BATCH = 64
+DEFAULT_ACTOR_CPUS = 1.0  # what an engine actor reserves (--cpus-per-actor)
+READER_CPUS = 1.0  # what a reader task reserves (Ray's default for a task)
 
 
 def require_ray() -> Any:
@@ -308,6 +311,7 @@ def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, 
     """
     options = dict(config.engine_options)
     remote_args_fn = None
+    vllm: Any = None
     if config.gpus_per_actor is not None:
         gpus = config.gpus_per_actor
     elif config.engine == "vllm":
@@ -329,10 +333,43 @@ def engine_resources(config: RunConfig, cluster_gpus: float = 0.0) -> dict[str, 
         gpus = 0.0
     return {
         "num_gpus": gpus,
-        "num_cpus": 1.0,
+        "num_cpus": DEFAULT_ACTOR_CPUS if config.cpus_per_actor is None else config.cpus_per_actor,
         "ray_remote_args_fn": remote_args_fn,
+        "bundles": vllm.gpus if remote_args_fn is not None else 0,
         "engine_options": options,
     }
+
+
+def reader_slots(config: RunConfig, actor: Mapping[str, Any], cluster: Mapping[str, Any]) -> int:
+    """How many reader tasks may run at once beside the engine actors; a ConfigError, at once, for
+    a configuration that cannot make progress on this cluster.
+
+    The actors' CPUs and GPUs are set aside first and the readers get the whole CPUs left (a reader
+    task takes one): readers that took every CPU would leave a restarted actor nowhere to start,
+    and actors that take every CPU starve the readers (Ray Data then waits forever). ``cluster``:
+    ``ray.cluster_resources()`` when the run starts (an autoscaling cluster: what it has then).
+    """
+    actors = config.engine_actors
+    cpus, gpus = float(cluster.get("CPU", 0)), float(cluster.get("GPU", 0))
+    bundles = int(actor.get("bundles") or 0)  # vLLM's ray backend: {GPU: 1, CPU: 1} per bundle
+    actor_cpus = float(bundles or actor["num_cpus"])
+    actor_gpus = float(bundles or actor["num_gpus"])
+    if actor_gpus and actors * actor_gpus > gpus:
+        raise ConfigError(
+            f"--engine-actors {actors} x {actor_gpus:g} GPU each need {actors * actor_gpus:g} GPUs; "
+            f"the Ray cluster has {gpus:g}",
+            hint="use fewer --engine-actors, set --gpus-per-actor, or add GPU nodes",
+        )
+    free = cpus - actors * actor_cpus
+    if free < READER_CPUS:
+        raise ConfigError(
+            f"--engine-actors {actors} x {actor_cpus:g} CPU each leave {max(free, 0.0):g} of the Ray "
+            f"cluster's {cpus:g} CPUs to the reader tasks, which need {READER_CPUS:g}: nothing could "
+            "be read",
+            hint="use fewer --engine-actors, a smaller --cpus-per-actor (an actor that waits on a GPU "
+            "or a server needs little CPU), or more CPUs",
+        )
+    return int(free // READER_CPUS)
 
 
 def placement_group_strategy(bundles: int) -> dict[str, Any]:
@@ -428,11 +465,15 @@ class RayCaptionRun(CaptionRun):
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = False  # the run's own progress, fed from the actors
         context.print_on_execution_start = False
+        actor = engine_resources(cfg, float(resources.get("GPU", 0)))
+        readers = min(partitions, reader_slots(cfg, actor, resources))  # checked before the run began
         units = ray.data.from_items(
             [{"partition": p} for p in range(partitions)], override_num_blocks=partitions
         )
         events = units.flat_map(
             partition_events,
+            num_cpus=READER_CPUS,
+            concurrency=readers,  # the actors' share stays free (see reader_slots)
             fn_kwargs={
                 "spec": ray.put(spec),
                 "partitions": partitions,
@@ -440,7 +481,6 @@ class RayCaptionRun(CaptionRun):
                 "stop_path": str(stop_path),
             },
         )
-        actor = engine_resources(cfg, float(resources.get("GPU", 0)))
         placement = {"ray_remote_args_fn": actor["ray_remote_args_fn"]} if actor["ray_remote_args_fn"] else {}
         actor_config = replace(cfg, engine_options=actor["engine_options"])
         return events.map_batches(
@@ -484,6 +524,17 @@ class RayCaptionRun(CaptionRun):
         report.not_stored += outcome.get("not_stored", [])
         self._notify()
 
+    def _count_stored(self, store: CaptionStore) -> None:
+        """A run that did not complete: its captions and failures as the store holds them (the
+        outcomes of the batches the actors held when the driver left never reached it)."""
+        try:
+            con = store.connect()
+            for view in ("captions", "failures"):
+                sql = f"SELECT count(*) FROM {view} WHERE run_id = ?"
+                setattr(self.report, view, int(fetch_row(con, sql, [self.run_id])[0]))
+        except (PoutineError, OSError, duckdb.Error):  # the summary keeps the outcomes' counts
+            pass
+
     def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
         cfg = self.config
         if cfg.engine_actors < 1:
@@ -491,40 +542,51 @@ class RayCaptionRun(CaptionRun):
         ray = require_ray()
         started_ray = self._connect(ray)
         self._cluster = cluster_info(ray)
+        try:  # a configuration that cannot make progress on this cluster is refused at once
+            resources = self._cluster["resources"]
+            reader_slots(cfg, engine_resources(cfg, float(resources.get("GPU", 0))), resources)
+        except ConfigError:
+            if started_ray:
+                ray.shutdown()
+            raise
         spec = self._locked_spec(store, locks)
         store.write_run(self._run_record(started_at))
         stop_path = store.root / LOCKS / f"stop-{self.run_id}"
         stop_path.parent.mkdir(parents=True, exist_ok=True)
         finished = threading.Event()
-        try:
-            with StopSignals(cfg.grace_s) as stop:
+        with StopSignals(cfg.grace_s) as stop:
+            try:
                 threading.Thread(
                     target=_mark_stop, args=(stop, stop_path, finished), daemon=True, name="ray-stop"
                 ).start()
                 dataset = self._dataset(ray, spec, stop_path)
                 for row in dataset.iter_rows():
-                    self._take(json.loads(row["outcome"]))
+                    stop.call_shielded(self._take, json.loads(row["outcome"]))
                 self.report.status = "interrupted" if stop.requested else "completed"
-        except KeyboardInterrupt:
-            self.report.status = "interrupted"
-            raise
-        except Exception as exc:
-            error = _poutine_error(exc)
-            self.report.status = "failed"
-            shown = error or exc
-            self.report.error = (
-                str(shown) if isinstance(shown, EngineError) else f"{type(shown).__name__}: {shown}"
-            )
-            if error is not None and error is not exc:
-                raise error from exc
-            raise
-        finally:
-            finished.set()
-            stop_path.unlink(missing_ok=True)
-            self._notify()
-            store.write_run(self._run_record(started_at))
-            if started_ray:
-                ray.shutdown()
+            except KeyboardInterrupt:  # a second signal, or the grace period over: leave at once
+                self.report.status = "interrupted"
+            except Exception as exc:
+                error = _poutine_error(exc)
+                self.report.status = "failed"
+                shown = error or exc
+                self.report.error = (
+                    str(shown) if isinstance(shown, EngineError) else f"{type(shown).__name__}: {shown}"
+                )
+                if error is not None and error is not exc:
+                    raise error from exc
+                raise
+            finally:
+                stop.disarm()
+                finished.set()
+                stop_path.unlink(missing_ok=True)
+                if stop.requested:
+                    self.report.stopped_by = signal_name(stop.signum)
+                if started_ray:
+                    ray.shutdown()  # the actors stop writing before the store is counted
+                if self.report.status != "completed":
+                    self._count_stored(store)
+                self._notify()
+                store.write_run(self._run_record(started_at))
         if self.report.status == "interrupted":
-            raise RunInterrupted(self.report)
+            raise RunInterrupted(self.report, stop.signum)
         return self.report

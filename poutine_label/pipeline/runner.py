@@ -128,6 +128,7 @@ class RunConfig:
     ray_partitions: int | None = None  # None: the cluster's CPUs
     ray_batch_size: int | None = None  # None: max_in_flight, else 64
     gpus_per_actor: float | None = None  # None: from the engine (ray_executor.engine_resources)
+    cpus_per_actor: float | None = None  # None: 1 (ray_executor.engine_resources)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -158,6 +159,7 @@ class RunConfig:
                     "ray_partitions": self.ray_partitions,
                     "ray_batch_size": self.ray_batch_size,
                     "gpus_per_actor": self.gpus_per_actor,
+                    "cpus_per_actor": self.cpus_per_actor,
                 }
                 if self.executor == "ray"
                 else {}
@@ -319,6 +321,7 @@ class CaptionRun:
             },
             "elapsed_s": round(self.report.elapsed_s, 3),
             "status": self.report.status,
+            "stopped_by": self.report.stopped_by,
             "error": self.report.error,
         }
 
