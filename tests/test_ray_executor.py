@@ -345,3 +345,129 @@ def test_an_engine_error_in_an_actor_fails_the_run_with_its_message(ray_cluster,
         run(config(demo_dataset, tmp_path / "store", engine_options={"fail_after": "0"}))
     record = CaptionStore.open(tmp_path / "store").run_records()[0]
     assert record["status"] == "failed" and "scripted engine failure" in record["error"]
+
+
+def test_a_cluster_without_room_for_the_readers_is_refused_with_the_reason(demo_dataset, tmp_path):
+    from poutine_label.errors import ConfigError
+    from poutine_label.pipeline.ray_executor import reader_slots
+
+    def slots(cluster, **over):
+        cfg = config(demo_dataset, tmp_path, **over)
+        return reader_slots(cfg, engine_resources(cfg, float(cluster.get("GPU", 0))), cluster)
+
+    assert slots({"CPU": 4}, engine_actors=2) == 2  # the actors' CPUs stay theirs
+    assert slots({"CPU": 2}, engine_actors=2, cpus_per_actor=0.5) == 1
+    assert slots({"CPU": 2}, engine_actors=1) == 1
+    with pytest.raises(ConfigError, match=r"2 x 1 CPU each leave 0 of the Ray cluster's 2 CPUs"):
+        slots({"CPU": 2}, engine_actors=2)
+    with pytest.raises(ConfigError, match=r"2 x 1 GPU each need 2 GPUs; the Ray cluster has 1"):
+        slots({"CPU": 16, "GPU": 1}, engine="vllm", engine_actors=2)
+    # vLLM's ray backend: each actor's placement group takes TP x PP bundles of {GPU: 1, CPU: 1}
+    tp2 = {"tensor_parallel_size": "2", "distributed_executor_backend": "ray"}
+    assert slots({"CPU": 8, "GPU": 4}, engine="vllm", engine_options=tp2, engine_actors=2) == 4
+    with pytest.raises(ConfigError, match="need 6 GPUs"):
+        slots({"CPU": 8, "GPU": 4}, engine="vllm", engine_options=tp2, engine_actors=3)
+
+
+# Runs on a Ray cluster of 2 CPUs, in a process of its own (one Ray per process; the module's has 4).
+TWO_CPU_SCRIPT = """
+import json, os, signal, sys, threading, time
+from pathlib import Path
+import ray
+from poutine_label.cli.main import app
+from poutine_label.pipeline import RunConfig, RunInterrupted, run
+from poutine_label.store import CaptionStore
+
+root, work = sys.argv[1], Path(sys.argv[2])
+ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="warning", log_to_driver=False,
+         runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}})
+out = {}
+
+def cli(*extra):
+    args = ["run", "-d", "frames-jsonl", "--root", root, "-m", "m", "--executor", "ray", "--format", "json",
+            "--ray-batch-size", "3", "--max-in-flight", "3", "--engine-actors", "2", *extra]
+    t0 = time.monotonic()
+    try:
+        code = app(args, standalone_mode=False) or 0  # the exit code, as the command line's
+    except Exception as exc:
+        code = f"{type(exc).__name__}: {exc}"
+    return code, time.monotonic() - t0
+
+# 1. two actors of one CPU each: no CPU left for a reader task
+out["refused"] = cli("--store", str(work / "refused"), "-e", "ray-scripted")
+
+# 2. two actors of half a CPU, one of them killed while it holds a batch: the run completes
+pids = work / "pids"
+pids.mkdir()
+def kill_the_first_blocked_actor():
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        found = sorted(pids.glob("pid-*"))
+        if found:
+            (pids / "killed").write_text("1")
+            os.kill(int(found[0].read_text()), signal.SIGKILL)
+            out["killed"] = True
+            return
+        time.sleep(0.05)
+threading.Thread(target=kill_the_first_blocked_actor, daemon=True).start()
+out["tight"] = cli("--store", str(work / "tight"), "-e", "ray-killable", "--cpus-per-actor", "0.5",
+                   "--engine-opt", f"pid_dir={pids}", "--engine-opt", "block_after=4")
+con = CaptionStore.open(work / "tight").connect()
+out["tight_captions"] = con.execute("SELECT count(*), count(DISTINCT frame_key) FROM captions").fetchall()[0]
+
+# 3. SIGTERM twice on the driver while an actor holds a batch: it leaves at once, counting the store
+held = work / "held"
+held.mkdir()
+store = work / "sigterm"
+def terminate_twice():
+    deadline = time.monotonic() + 120
+    while not list(held.glob("pid-*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(1.0)
+    os.kill(os.getpid(), signal.SIGTERM)
+threading.Thread(target=terminate_twice, daemon=True).start()
+cfg = RunConfig(dataset="frames-jsonl", root=Path(root), store=store, engine="ray-killable", model="m",
+                executor="ray", engine_options={"pid_dir": str(held), "block_after": "3"},
+                ray_batch_size=3, max_in_flight=3, ray_partitions=1, grace_s=600)
+t0 = time.monotonic()
+try:
+    run(cfg)
+except RunInterrupted as stop:
+    report = stop.report
+    con = CaptionStore.open(store).connect()
+    stored = con.execute("SELECT count(*) FROM captions WHERE run_id = ?", [report.run_id]).fetchall()[0][0]
+    record = next(r for r in CaptionStore.open(store).run_records() if r["run_id"] == report.run_id)
+    out["sigterm"] = {"status": report.status, "by": report.stopped_by, "captions": report.captions,
+                      "stored": stored, "record": record["status"], "s": time.monotonic() - t0}
+print("RESULT " + json.dumps(out), flush=True)
+os._exit(0)  # the held actor is not waited for: ray goes with this process
+"""
+
+
+def test_two_engine_actors_on_a_two_cpu_cluster_refuse_at_once_or_finish(ray_site, larger_dataset, tmp_path):
+    import subprocess
+    import sys
+
+    path = os.pathsep.join(p for p in (str(ray_site), str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONPATH": path, "NO_COLOR": "1", "HF_HUB_OFFLINE": "1"}
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run(
+        [sys.executable, "-c", TWO_CPU_SCRIPT, str(larger_dataset.root), str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
+    assert lines, done.stdout[-3000:] + done.stderr[-3000:]
+    out = json.loads(lines[-1][len("RESULT ") :])
+    code, elapsed_s = out["refused"]
+    assert code == 1 and elapsed_s < 30, out  # refused before anything is scheduled
+    assert "leave 0 of the Ray cluster's 2 CPUs to the reader tasks" in done.stderr
+    code, _ = out["tight"]
+    assert code == 0 and out.get("killed"), (out, done.stderr[-3000:])
+    assert out["tight_captions"] == [30, 30]  # after the actor's death: one caption per frame
+    sigterm = out["sigterm"]
+    assert sigterm["status"] == sigterm["record"] == "interrupted" and sigterm["by"] == "SIGTERM"
+    assert sigterm["captions"] == sigterm["stored"] > 0  # what was stored, counted from the store

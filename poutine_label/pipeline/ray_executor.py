@@ -13,7 +13,10 @@ sums the outcomes; the work happens in Ray:
    Images cross the process boundary as PNG bytes: lossless, so the engine sees the local run's
    pixels;
 3. **engine actors** (``map_batches`` with :class:`EngineActor`, ``--engine-actors`` of them, each
-   reserving the engine's GPUs, :func:`engine_resources`): each builds the engine plugin once,
+   reserving the engine's GPUs and ``--cpus-per-actor`` CPUs, 1 by default,
+   :func:`engine_resources`; at most as many reader tasks run at once as the CPUs left allow, and
+   a cluster that leaves none, or lacks the actors' GPUs, is refused before anything is
+   scheduled, :func:`reader_slots`): each builds the engine plugin once,
    answers its batches through the local run's :class:`AnswerStream` (answer policy, retries,
    in-flight bound), writes frames, captions (each with its checks, in one group) and failures
    with its own :class:`StoreWriter` into the part folder ``<run_id>-a<id>`` (two actors never
@@ -34,12 +37,15 @@ retry's writer (which reads the stored caption ids when the actor starts) drops 
 ``captions`` view keeps one row per caption id in any case. A killed driver releases its locks;
 the next run (either executor) resumes from the store.
 
-Stopping (Ctrl-C on the driver, best effort): the first SIGINT writes a stop marker into the store
-(``locks/stop-<run_id>``); the reader tasks stop emitting when they see it, the actors take no
-new batch (the rows queued between the stages are dropped: their frames stay to do), answer and
-flush the batch they hold, and the run ends ``interrupted`` (exit 130). A second SIGINT leaves at once:
-Ray cancels the actors, and only their unflushed batches are lost. The marker lives in the store
-because the store is the one folder every node shares.
+Stopping (a signal to the driver, as for a local run: SIGINT, SIGTERM or SIGHUP): the first
+writes a stop marker into the store (``locks/stop-<run_id>``); the reader tasks stop emitting when
+they see it, the actors take no new batch (the rows queued between the stages are dropped: their
+frames stay to do), answer and flush the batch they hold, and the run ends ``interrupted`` (exit
+128 + the signal's number). A second signal, or the end of ``--grace-s``, leaves at once: Ray
+cancels the actors, and only their unflushed batches are lost. A run that did not complete
+reports its captions and failures as the store holds them (the outcomes of the batches in the
+actors never reach the driver). The marker lives in the store because the store is the one
+folder every node shares.
 """
 
 from __future__ import annotations

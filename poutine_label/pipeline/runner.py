@@ -8,12 +8,15 @@ once with the next attempt's sampling. The writer flushes atomic Parquet parts e
 ``flush_rows`` rows or ``flush_seconds`` seconds. The engine is loaded when the first job needs
 it, so re-opening a finished run costs only the done-set lookup.
 
-Stopping:
+Stopping (``stopping.py``; SIGINT, SIGTERM and SIGHUP alike):
 
-* Ctrl-C once: no new frame is admitted; the requests in flight are answered (their retries
-  included) and written, the writer flushes, the run record says ``interrupted`` and the CLI
-  exits with 130;
-* Ctrl-C twice: stop at once (the answers already received are still flushed);
+* the first signal: no new frame is admitted (also while the run waits for room in a full
+  engine, or for the feeder); the requests in flight are answered (their retries included) and
+  written for at most ``grace_s`` (``run --grace-s``, 25 s), the writer flushes, the run record
+  says ``interrupted`` and names the signal (``stopped_by``), and the CLI exits with 128 + the
+  signal's number (130, 143, 129);
+* a second signal, or the end of the grace period: stop at once (the answers already received
+  are still flushed; the requests left in flight are counted as ``abandoned`` and stay to do);
 * ``kill -9``: at most the rows not yet flushed are lost; every part on disk is complete (they are
   renamed into place), and the next run skips what is stored and completes the set.
 
@@ -383,16 +386,18 @@ class CaptionRun:
 
     def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
         cfg = self.config
-        spec = self._locked_spec(store, locks)
-        writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
-        store.write_run(self._run_record(started_at))
-        # --limit means "the first N frames": keep the reader's order, in this process.
-        feeder = Feeder(
-            spec,
-            workers=0 if cfg.limit is not None else cfg.workers,
-            queue_size=cfg.queue_size,
-        )
+        # From here a stop signal is the run's: one that comes while the done set is read stops
+        # the run before it admits anything (the record then says `interrupted`).
         with StopSignals(cfg.grace_s) as stop:
+            spec = self._locked_spec(store, locks)
+            writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
+            store.write_run(self._run_record(started_at))
+            # --limit means "the first N frames": keep the reader's order, in this process.
+            feeder = Feeder(
+                spec,
+                workers=0 if cfg.limit is not None else cfg.workers,
+                queue_size=cfg.queue_size,
+            )
             answering = AnswerStream(
                 self._engine_for_run,
                 max_in_flight=cfg.max_in_flight,
