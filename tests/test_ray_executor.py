@@ -415,7 +415,9 @@ out["tight"] = cli("--store", str(work / "tight"), "-e", "ray-killable", "--cpus
 con = CaptionStore.open(work / "tight").connect()
 out["tight_captions"] = con.execute("SELECT count(*), count(DISTINCT frame_key) FROM captions").fetchall()[0]
 
-# 3. SIGTERM twice on the driver while an actor holds a batch: it leaves at once, counting the store
+# 3. SIGTERM twice on the driver while the actor holds a batch with one answer flushed (one request
+#    at a time, a part per row; the engine blocks at its 5th request): it leaves at once, and reports
+#    the 4 captions stored, not the 3 whose outcomes came back
 held = work / "held"
 held.mkdir()
 store = work / "sigterm"
@@ -428,8 +430,8 @@ def terminate_twice():
     os.kill(os.getpid(), signal.SIGTERM)
 threading.Thread(target=terminate_twice, daemon=True).start()
 cfg = RunConfig(dataset="frames-jsonl", root=Path(root), store=store, engine="ray-killable", model="m",
-                executor="ray", engine_options={"pid_dir": str(held), "block_after": "3"},
-                ray_batch_size=3, max_in_flight=3, ray_partitions=1, grace_s=600)
+                executor="ray", engine_options={"pid_dir": str(held), "block_after": "4"},
+                ray_batch_size=3, max_in_flight=1, flush_rows=1, ray_partitions=1, grace_s=600)
 t0 = time.monotonic()
 try:
     run(cfg)
@@ -470,4 +472,4 @@ def test_two_engine_actors_on_a_two_cpu_cluster_refuse_at_once_or_finish(ray_sit
     assert out["tight_captions"] == [30, 30]  # after the actor's death: one caption per frame
     sigterm = out["sigterm"]
     assert sigterm["status"] == sigterm["record"] == "interrupted" and sigterm["by"] == "SIGTERM"
-    assert sigterm["captions"] == sigterm["stored"] > 0  # what was stored, counted from the store
+    assert sigterm["captions"] == sigterm["stored"] == 4  # what was stored, counted from the store

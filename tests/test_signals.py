@@ -289,3 +289,60 @@ def test_feeder_workers_survive_the_groups_stop_signals_from_their_first_instant
     assert not [e for e in events if isinstance(e, CrashEvent)]
     assert sum(isinstance(e, JobEvent) for e in events) == FRAMES
     assert not spawned_children()  # closed: killed, as they ignore SIGTERM
+
+
+class NeverAnswers:
+    """An async engine whose requests never finish (a hung server): only the grace period ends them."""
+
+    @staticmethod
+    def build(bound: int):
+        import asyncio
+        import threading
+
+        from poutine_label.plugins import AsyncEngine, Engine, EngineConfig
+
+        class Hung(AsyncEngine, Engine):
+            def __init__(self) -> None:
+                super().__init__(EngineConfig("hung"))
+                self.started: list[str] = []
+                self.full = threading.Event()
+
+            async def agenerate(self, request):
+                self.started.append(request.request_id)
+                if len(self.started) == bound:
+                    self.full.set()
+                await asyncio.Event().wait()  # cancelled when the run closes its stream
+
+        return Hung()
+
+
+@pytest.mark.skipif(
+    __import__("threading").current_thread() is not __import__("threading").main_thread(),
+    reason="needs the main thread",
+)
+def test_a_run_waiting_on_a_hung_engine_stops_after_the_grace_period(larger_dataset, tmp_path):
+    import threading
+
+    from poutine_label.pipeline import RunConfig, RunInterrupted
+    from poutine_label.pipeline.runner import CaptionRun
+    from poutine_label.store import CaptionStore
+
+    engine = NeverAnswers.build(bound=2)
+    cfg = RunConfig(
+        dataset="frames-jsonl", root=larger_dataset.root, store=tmp_path / "s", engine="hung", model="m",
+        max_in_flight=2, grace_s=0.5,
+    )  # fmt: skip
+
+    def terminate_when_full() -> None:
+        if engine.full.wait(60):
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=terminate_when_full, daemon=True).start()
+    with pytest.raises(RunInterrupted) as stopped:
+        CaptionRun(cfg, engine=engine).execute()  # waits for room in the full engine meanwhile
+    report = stopped.value.report
+    assert stopped.value.signum == signal.SIGTERM and report.stopped_by == "SIGTERM"
+    assert (report.submitted, report.abandoned, report.captions, report.failures) == (2, 2, 0, 0)
+    assert len(engine.started) == 2  # nothing admitted after the signal
+    (record,) = CaptionStore.open(tmp_path / "s").run_records()
+    assert record["status"] == "interrupted" and record["count_abandoned"] == 2
