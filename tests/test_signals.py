@@ -218,6 +218,7 @@ def test_signals_inside_a_shielded_section_wait_for_its_end():
 
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+STOPS = {signal.SIGTERM, signal.SIGHUP, signal.SIGINT}
 
 
 def spawned_children() -> list[int]:
@@ -234,8 +235,14 @@ def spawned_children() -> list[int]:
     return found
 
 
-def ignored_signals(pid: int) -> set[int]:
-    line = next(x for x in Path(f"/proc/{pid}/status").read_text().splitlines() if x.startswith("SigIgn"))
+def ignored_signals(pid: int, field: str = "SigIgn") -> set[int]:
+    """The signals process ``pid`` ignores (``SigBlk``: blocks); all once it is gone (its death is
+    a CrashEvent)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return set(range(1, 65))
+    line = next(x for x in status.splitlines() if x.startswith(field))
     mask = int(line.split()[1], 16)
     return {n for n in range(1, 65) if mask >> (n - 1) & 1}
 
@@ -262,12 +269,16 @@ def test_feeder_workers_survive_the_groups_stop_signals_from_their_first_instant
     )
     feeder = Feeder(spec, workers=2, queue_size=1)
     signalled: set[int] = set()
+    exposed: list[tuple[int, list[int]]] = []
 
     def signal_each_worker_at_once() -> None:
         deadline = time.monotonic() + 60
         while len(signalled) < 2 and time.monotonic() < deadline:
             for pid in set(spawned_children()) - signalled:
-                for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+                covered = ignored_signals(pid) | ignored_signals(pid, "SigBlk")
+                if not covered >= STOPS:  # a signal now would be acted on
+                    exposed.append((pid, sorted(covered)))
+                for sig in STOPS:
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(pid, sig)
                 signalled.add(pid)
@@ -281,11 +292,14 @@ def test_feeder_workers_survive_the_groups_stop_signals_from_their_first_instant
             events.append(event)
             if len(events) == 1:
                 shooter.join(timeout=60)
-                for pid in spawned_children():
-                    assert {signal.SIGTERM, signal.SIGHUP, signal.SIGINT} <= ignored_signals(pid)
+                wait_for(
+                    lambda: all(ignored_signals(pid) >= STOPS for pid in spawned_children()),
+                    "both workers to ignore the stop signals (they may still be starting)",
+                    timeout_s=60,
+                )
     finally:
         feeder.close()
-    assert len(signalled) == 2
+    assert len(signalled) == 2 and not exposed, exposed  # blocked, then ignored, from the start
     assert not [e for e in events if isinstance(e, CrashEvent)]
     assert sum(isinstance(e, JobEvent) for e in events) == FRAMES
     assert not spawned_children()  # closed: killed, as they ignore SIGTERM

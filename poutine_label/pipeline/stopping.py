@@ -65,7 +65,11 @@ class StopSignals:
         self.deadline: float | None = None  # time.monotonic() when the drain must end
         self.stopped_now = False
         self._previous: dict[int, Any] = {}
-        self._timer: threading.Timer | None = None
+        # The grace period's watcher: started before any signal, so that a handler only sets an
+        # event (starting a thread in a handler could wait on a lock the interrupted code holds).
+        self._signalled = threading.Event()
+        self._disarmed = threading.Event()
+        self._watcher: threading.Thread | None = None
         self._armed = True
         self._shield = 0
         self._deferred: str | None = None
@@ -79,10 +83,15 @@ class StopSignals:
         if threading.current_thread() is threading.main_thread():
             for sig in STOP_SIGNALS:
                 self._previous[sig] = signal.signal(sig, self._handle)
+            if self.grace_s is not None:
+                self._watcher = threading.Thread(target=self._watch_grace, daemon=True, name="stop-grace")
+                self._watcher.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.disarm()
+        if self._watcher is not None:  # its last interrupt_main, if any, reaches this handler
+            self._watcher.join(timeout=1.0)
         for sig, previous in self._previous.items():
             signal.signal(sig, previous)
         self._previous = {}
@@ -96,9 +105,8 @@ class StopSignals:
     def disarm(self) -> None:
         """From now on signals are only noted (the run is flushing): nothing is raised."""
         self._armed = False
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
+        self._disarmed.set()
+        self._signalled.set()  # the watcher, if no signal came, ends too
 
     @contextlib.contextmanager
     def shielded(self) -> Iterator[None]:
@@ -122,19 +130,18 @@ class StopSignals:
             self.signum = signum
             if self.grace_s is not None:
                 self.deadline = time.monotonic() + self.grace_s
-                if self._armed:
-                    # A timer thread cannot raise in the main thread; it re-enters this handler
-                    # there (interrupt_main simulates the signal), which then stops at once.
-                    self._timer = threading.Timer(self.grace_s, self._grace_over)
-                    self._timer.daemon = True
-                    self._timer.start()
+            self._signalled.set()
             return
         self._stop_now(f"second signal ({signal_name(signum)})")
 
-    def _grace_over(self) -> None:
-        if self._armed and self.signum is not None:
-            self._grace_expired = True
-            _thread.interrupt_main(signal.Signals(self.signum))
+    def _watch_grace(self) -> None:
+        """The end of the grace period: a thread cannot raise in the main thread, so it re-enters
+        the handler there (``interrupt_main`` simulates the first signal), which stops at once."""
+        self._signalled.wait()
+        if self._disarmed.wait(self.grace_s) or self.signum is None:
+            return
+        self._grace_expired = True
+        _thread.interrupt_main(signal.Signals(self.signum))
 
     def _stop_now(self, why: str) -> None:
         if self._grace_expired:
