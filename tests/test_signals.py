@@ -155,6 +155,7 @@ def test_a_stop_signal_to_the_process_group_drains_and_the_resume_completes(
     report, err = finish(proc)
     assert proc.returncode == code, err
     assert report["status"] == "interrupted" and report["stopped_by"] == sig.name, report
+    assert f"{sig.name}: stopping: no new frame is admitted" in err  # said when it came
     assert f"interrupted by {sig.name}" in err and "re-run the same command to resume" in err
     # every request in flight was answered and written: nothing admitted was lost
     assert report["abandoned"] == 0

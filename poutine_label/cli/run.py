@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
 
 from poutine_label.answers import RetryPolicy
 from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, sizes_summary, token_budget
@@ -23,7 +25,7 @@ from poutine_label.cli.progress import RunProgress
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
-from poutine_label.pipeline import RunConfig, RunInterrupted, resolve_shard, run
+from poutine_label.pipeline import RunConfig, RunInterrupted, RunReport, resolve_shard, run
 from poutine_label.pipeline.feeder import annotation_frames
 from poutine_label.pipeline.stopping import DEFAULT_GRACE_S
 from poutine_label.plugins import SamplingParams, open_reader
@@ -270,7 +272,7 @@ def run_command(
     interrupted = False
     with RunProgress(err, log_format=log_format, total=total) as progress:
         try:
-            report = run(config, progress=progress)
+            report = run(config, progress=_announcing_stop(progress, err, grace_s))
         except RunInterrupted as stop:
             report, interrupted = stop.report, True
     data = report.to_json()
@@ -313,6 +315,31 @@ def run_command(
         err.print(line, markup=False, highlight=False)
     if interrupted:
         raise typer.Exit(interrupted_exit_code(report.stopped_by))
+
+
+def _announcing_stop(progress: RunProgress, err: Console, grace_s: float) -> Callable[[RunReport], None]:
+    """The progress callback, and one line on stderr when the run first reports a stop signal."""
+    told = False
+
+    def callback(report: RunReport) -> None:
+        nonlocal told
+        if report.stopped_by and not told and report.status == "running":
+            told = True
+            in_flight = max(report.submitted - report.captions - report.failures, 0)
+            drain = (
+                f"the {in_flight} requests in flight are answered for at most {grace_s:g} s "
+                "(a second signal stops at once)"
+                if in_flight
+                else "nothing is in flight"
+            )
+            err.print(
+                f"{report.stopped_by}: stopping: no new frame is admitted; {drain}",
+                markup=False,
+                highlight=False,
+            )
+        progress(report)
+
+    return callback
 
 
 def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, estimate, fmt) -> None:

@@ -78,7 +78,7 @@ from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent,
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import issue_row
 from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport
-from poutine_label.pipeline.stopping import StopSignals, signal_name
+from poutine_label.pipeline.stopping import StopSignals
 from poutine_label.store import CaptionStore, fetch_row
 from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks
@@ -406,11 +406,13 @@ def cluster_info(ray: Any) -> dict[str, Any]:
     return {"nodes": nodes, "resources": ray.cluster_resources()}
 
 
-def _mark_stop(stop: Any, path: Path, finished: threading.Event) -> None:
-    """Write the stop marker as soon as the first Ctrl-C is seen (the driver may be waiting on Ray)."""
+def _mark_stop(stop: Any, path: Path, finished: threading.Event, seen: Callable[[], None]) -> None:
+    """Write the stop marker as soon as the first signal is seen (the driver may be waiting on
+    Ray), then call ``seen``."""
     while not finished.wait(0.1):
         if stop.requested:
             path.write_text(datetime.now(UTC).isoformat(timespec="seconds") + "\n", encoding="utf-8")
+            seen()
             return
 
 
@@ -563,7 +565,10 @@ class RayCaptionRun(CaptionRun):
         with StopSignals(cfg.grace_s) as stop:
             try:
                 threading.Thread(
-                    target=_mark_stop, args=(stop, stop_path, finished), daemon=True, name="ray-stop"
+                    target=_mark_stop,
+                    args=(stop, stop_path, finished, lambda: self._stopping(stop)),
+                    daemon=True,
+                    name="ray-stop",
                 ).start()
                 dataset = self._dataset(ray, spec, stop_path)
                 for row in dataset.iter_rows():
@@ -585,8 +590,7 @@ class RayCaptionRun(CaptionRun):
                 stop.disarm()
                 finished.set()
                 stop_path.unlink(missing_ok=True)
-                if stop.requested:
-                    self.report.stopped_by = signal_name(stop.signum)
+                self._stopping(stop)
                 if started_ray:
                     ray.shutdown()  # the actors stop writing before the store is counted
                 if self.report.status != "completed":

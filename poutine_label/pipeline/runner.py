@@ -411,7 +411,7 @@ class CaptionRun:
                 self._feed(feeder, answering, writer, stop)
                 # A stop signal (once) or the end of the frames: nothing new is admitted, what is
                 # in flight is answered and written (for at most the grace period after a signal).
-                answering.drain(stop.remaining_s)
+                answering.drain(lambda: self._stopping(stop))
                 self.report.status = "interrupted" if stop.requested else "completed"
             except KeyboardInterrupt:  # a second signal, the grace period over, or Ctrl-C elsewhere
                 self.report.status = "interrupted"
@@ -424,8 +424,7 @@ class CaptionRun:
             finally:
                 stop.disarm()  # nothing interrupts the flush
                 self.report.abandoned = len(answering.jobs)  # in flight, never answered: still to do
-                if stop.requested:
-                    self.report.stopped_by = signal_name(stop.signum)
+                self._stopping(stop)
                 answering.close()
                 feeder.close()
                 writer.close()
@@ -477,6 +476,15 @@ class CaptionRun:
                 break
             if not isinstance(event, JobEvent):
                 self._notify()
+        self._stopping(stop)
+
+    def _stopping(self, stop: StopSignals) -> float | None:
+        """Seconds left to drain after a stop signal (None: none came, or no bound); the first time
+        a signal is seen, the report names it and the progress hears of it (in this thread)."""
+        if stop.requested and self.report.stopped_by is None:
+            self.report.stopped_by = signal_name(stop.signum)
+            self._notify()
+        return stop.remaining_s()
 
 
 class FeederError(PoutineError):
