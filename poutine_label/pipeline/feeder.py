@@ -48,6 +48,7 @@ from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import Job, prepare_job
 from poutine_label.pipeline.rows import frame_row
 from poutine_label.pipeline.sharding import Shard, stable_bucket
+from poutine_label.pipeline.stopping import STOP_SIGNALS
 from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
 from poutine_label.prompts import UnknownVariantError, load_prompt
 
@@ -261,16 +262,11 @@ def die_with_parent(parent: int, period_s: float = WATCHDOG_PERIOD_S) -> None:
     ).start()
 
 
-def _parent_signals() -> tuple[signal.Signals, ...]:
-    """The signals by which the run is stopped (it stops its workers itself)."""
-    return tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
-
-
 def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any, parent: int) -> None:
-    for sig in _parent_signals():
+    for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
     if hasattr(signal, "pthread_sigmask"):  # blocked by the parent while it started us
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, _parent_signals())
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     die_with_parent(parent)
     try:
         for event in frame_events(spec, worker, workers):
@@ -342,7 +338,7 @@ class Feeder:
             # Starting multiprocessing's resource tracker unblocks SIGINT and SIGTERM afterwards:
             # start it (when it is not running) before blocking them.
             resource_tracker.ensure_running()
-            previous = signal.pthread_sigmask(signal.SIG_BLOCK, _parent_signals())
+            previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             for proc in self._procs:
                 proc.start()
