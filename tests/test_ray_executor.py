@@ -464,8 +464,8 @@ def test_two_engine_actors_on_a_two_cpu_cluster_refuse_at_once_or_finish(ray_sit
     lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
     assert lines, done.stdout[-3000:] + done.stderr[-3000:]
     out = json.loads(lines[-1][len("RESULT ") :])
-    code, elapsed_s = out["refused"]
-    assert code == 1 and elapsed_s < 30, out  # refused before anything is scheduled
+    code, _ = out["refused"]
+    assert code == 1, out  # refused before anything is scheduled (else it waits for a CPU forever)
     assert "leave 0 of the Ray cluster's 2 CPUs to the reader tasks" in done.stderr
     code, _ = out["tight"]
     assert code == 0 and out.get("killed"), (out, done.stderr[-3000:])

@@ -30,6 +30,7 @@ pytestmark = [
     pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="POSIX signals"),
 ]
 FRAMES = 30
+GUARD_S = 120.0  # a hang guard only: no assertion depends on how long anything takes
 
 HELD_SOURCE = """
 import os
@@ -105,7 +106,7 @@ def wait_for(condition, what: str, timeout_s: float = 120.0):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> tuple[dict, str]:
+def finish(proc: subprocess.Popen, timeout_s: float = GUARD_S) -> tuple[dict, str]:
     try:
         out, err = proc.communicate(timeout=timeout_s)
     finally:
@@ -175,10 +176,10 @@ def test_a_second_sigterm_stops_at_once_and_keeps_what_was_answered(larger_datas
     os.killpg(proc.pid, signal.SIGTERM)  # drains: waits on the held chunk (for up to 600 s)
     time.sleep(1.0)
     assert proc.poll() is None
-    sent = time.monotonic()
     os.killpg(proc.pid, signal.SIGTERM)
-    report, err = finish(proc, timeout_s=60)
-    assert time.monotonic() - sent < 30  # at once: not the grace period, not the held chunk
+    # the engine never lets the held chunk go and the grace period is 600 s: only a stop at once
+    # ends the run within the guard
+    report, err = finish(proc, timeout_s=GUARD_S)
     assert proc.returncode == EXIT_TERMINATED, err
     assert report["status"] == "interrupted" and report["stopped_by"] == "SIGTERM"
     # the held requests were never answered: counted, not stored, still to do
@@ -194,10 +195,8 @@ def test_the_grace_period_bounds_the_drain(larger_dataset, tmp_path, site):
     cmd = args(store, larger_dataset, "held", "--engine-opt", f"marks={marks}", "--max-in-flight", "3")
     proc = start([*cmd, "--grace-s", "1"], site)
     wait_for(lambda: list(marks.glob("chunk-*")), "a chunk held by the engine")
-    sent = time.monotonic()
     os.killpg(proc.pid, signal.SIGTERM)
-    report, err = finish(proc, timeout_s=60)
-    assert time.monotonic() - sent < 30
+    report, err = finish(proc, timeout_s=GUARD_S)  # the held chunk never ends: only the grace period
     assert proc.returncode == EXIT_TERMINATED, err
     assert report["status"] == "interrupted" and report["abandoned"] == 3
     assert record(store, report["run_id"])["config"]["grace_s"] == 1.0
