@@ -360,3 +360,32 @@ def test_a_run_waiting_on_a_hung_engine_stops_after_the_grace_period(larger_data
     assert len(engine.started) == 2  # nothing admitted after the signal
     (record,) = CaptionStore.open(tmp_path / "s").run_records()
     assert record["status"] == "interrupted" and record["count_abandoned"] == 2
+
+
+@pytest.mark.skipif(
+    __import__("threading").current_thread() is not __import__("threading").main_thread(),
+    reason="needs the main thread",
+)
+def test_two_signals_while_the_done_set_is_read_stop_the_run_before_it_writes(
+    larger_dataset, tmp_path, monkeypatch
+):
+    from poutine_label.pipeline import RunConfig, RunInterrupted
+    from poutine_label.pipeline.runner import CaptionRun
+    from poutine_label.store import CaptionStore
+
+    reads = []
+
+    def slow_done_set(self, store, locks):  # a large store: reading its ids takes a while
+        reads.append(1)
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # not reached: the second signal stops the run at once
+        raise AssertionError("not stopped")
+
+    monkeypatch.setattr(CaptionRun, "_locked_spec", slow_done_set)
+    cfg = RunConfig(dataset="frames-jsonl", root=larger_dataset.root, store=tmp_path / "s", model="m")
+    with pytest.raises(RunInterrupted) as stopped:
+        CaptionRun(cfg, engine=NeverAnswers.build(bound=1)).execute()
+    assert reads == [1] and stopped.value.signum == signal.SIGTERM
+    assert stopped.value.report.stopped_by == "SIGTERM" and stopped.value.report.submitted == 0
+    assert CaptionStore.open(tmp_path / "s").run_records() == []  # nothing was started

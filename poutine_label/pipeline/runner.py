@@ -389,7 +389,12 @@ class CaptionRun:
         # From here a stop signal is the run's: one that comes while the done set is read stops
         # the run before it admits anything (the record then says `interrupted`).
         with StopSignals(cfg.grace_s) as stop:
-            spec = self._locked_spec(store, locks)
+            try:
+                spec = self._locked_spec(store, locks)
+            except KeyboardInterrupt:  # stopped at once before anything was written
+                self.report.status = "interrupted"
+                self._stopping(stop)
+                raise RunInterrupted(self.report, stop.signum) from None
             writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
             store.write_run(self._run_record(started_at))
             # --limit means "the first N frames": keep the reader's order, in this process.
