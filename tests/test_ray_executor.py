@@ -1,7 +1,8 @@
 """``run --executor ray`` on a real local Ray cluster: the local executor's rows, actor deaths, bad input.
 
 One Ray instance serves the module (``ray.init(num_cpus=4)``: logical CPUs, so that two engine
-actors and the reader tasks fit; the machine may have fewer cores). Ray's worker processes import
+actors and the reader tasks fit; the machine may have fewer cores); the 2-CPU cluster test runs
+its own in a subprocess (one Ray per process). Ray's worker processes import
 this checkout and the test engines through ``PYTHONPATH`` in the job's runtime environment, as a
 cluster's workers import an installed poutine-label.
 """
