@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
 
 from poutine_label.answers import RetryPolicy
 from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, sizes_summary, token_budget
-from poutine_label.cli.errors import EXIT_INTERRUPTED
+from poutine_label.cli.errors import interrupted_exit_code
 from poutine_label.cli.options import (
     CURRENT_FRONT_PIXELS_HELP,
     MAX_IMAGE_PIXELS_HELP,
@@ -23,8 +25,9 @@ from poutine_label.cli.progress import RunProgress
 from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS
-from poutine_label.pipeline import RunConfig, RunInterrupted, resolve_shard, run
+from poutine_label.pipeline import RunConfig, RunInterrupted, RunReport, resolve_shard, run
 from poutine_label.pipeline.feeder import annotation_frames
+from poutine_label.pipeline.stopping import DEFAULT_GRACE_S
 from poutine_label.plugins import SamplingParams, open_reader
 from poutine_label.schemas import answer_token_budget
 
@@ -160,6 +163,23 @@ def run_command(
             "--gpus-per-actor", min=0.0, help="ray: GPUs per engine actor (default: from the engine)"
         ),
     ] = None,
+    cpus_per_actor: Annotated[
+        float | None,
+        typer.Option(
+            "--cpus-per-actor",
+            min=0.0,
+            help="ray: CPUs each engine actor reserves (default 1; the reader tasks get what is left)",
+        ),
+    ] = None,
+    grace_s: Annotated[
+        float,
+        typer.Option(
+            "--grace-s",
+            min=0.0,
+            help="after Ctrl-C, SIGTERM or SIGHUP, answer what is in flight for at most this long, "
+            "then write and exit (a second signal: at once)",
+        ),
+    ] = DEFAULT_GRACE_S,
     flush_rows: Annotated[int, typer.Option("--flush-rows", min=1, help="write a part every N rows")] = 256,
     flush_seconds: Annotated[
         float, typer.Option("--flush-seconds", min=0.1, help="... or every T seconds")
@@ -234,12 +254,14 @@ def run_command(
         queue_size=queue_size,
         flush_rows=flush_rows,
         flush_seconds=flush_seconds,
+        grace_s=grace_s,
         executor=executor,
         ray_address=ray_address,
         engine_actors=engine_actors,
         ray_partitions=ray_partitions,
         ray_batch_size=ray_batch_size,
         gpus_per_actor=gpus_per_actor,
+        cpus_per_actor=cpus_per_actor,
     )
     if executor not in ("local", "ray"):
         raise ConfigError(f"--executor must be local or ray, got {executor!r}")
@@ -250,7 +272,7 @@ def run_command(
     interrupted = False
     with RunProgress(err, log_format=log_format, total=total) as progress:
         try:
-            report = run(config, progress=progress)
+            report = run(config, progress=_announcing_stop(progress, err, grace_s))
         except RunInterrupted as stop:
             report, interrupted = stop.report, True
     data = report.to_json()
@@ -262,13 +284,21 @@ def run_command(
             highlight=False,
         )
     if interrupted:
+        by = f" by {report.stopped_by}" if report.stopped_by else ""
+        left = (
+            f" ({report.abandoned} requests in flight were not answered: their frames stay to do)"
+            if report.abandoned
+            else ""
+        )
         err.print(
-            "interrupted: finished captions are stored; re-run the same command to resume", markup=False
+            f"interrupted{by}: finished captions are stored{left}; re-run the same command to resume",
+            markup=False,
+            highlight=False,
         )
     if fmt is OutputFormat.json:
         emit_json(data)
         if interrupted:
-            raise typer.Exit(EXIT_INTERRUPTED)
+            raise typer.Exit(interrupted_exit_code(report.stopped_by))
         return
     rows = [[k, v] for k, v in data.items() if k not in ("issues", "not_stored", "error") and v is not None]
     stdout().print(table(f"run {report.run_id}", ["", "value"], rows))
@@ -284,7 +314,32 @@ def run_command(
     for line in report.not_stored[:20]:
         err.print(line, markup=False, highlight=False)
     if interrupted:
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(interrupted_exit_code(report.stopped_by))
+
+
+def _announcing_stop(progress: RunProgress, err: Console, grace_s: float) -> Callable[[RunReport], None]:
+    """The progress callback, and one line on stderr when the run first reports a stop signal."""
+    told = False
+
+    def callback(report: RunReport) -> None:
+        nonlocal told
+        if report.stopped_by and not told and report.status == "running":
+            told = True
+            in_flight = max(report.submitted - report.captions - report.failures, 0)
+            drain = (
+                f"the {in_flight} requests in flight are answered for at most {grace_s:g} s "
+                "(a second signal stops at once)"
+                if in_flight
+                else "nothing is in flight"
+            )
+            err.print(
+                f"{report.stopped_by}: stopping: no new frame is admitted; {drain}",
+                markup=False,
+                highlight=False,
+            )
+        progress(report)
+
+    return callback
 
 
 def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, estimate, fmt) -> None:

@@ -7,7 +7,11 @@ is decoded once), prepares jobs (image decoding, resizing, prompt rendering) and
 one bounded queue. The engine in the main process takes jobs from the queue while the workers
 prepare the next ones: the GPU does not wait on the CPU, and memory stays bounded by the queue.
 
-Workers ignore SIGINT: the main process decides how to stop (drain, then terminate them).
+Workers ignore SIGINT, SIGTERM and SIGHUP: the main process decides how to stop (drain, then
+kill them), also when a whole process group is signalled (``scancel``, a terminal's Ctrl-C, a
+container's stop). The signals stay blocked from before a worker is started until it ignores them,
+so a worker that is still starting cannot die of one either (and the run, not a crashed worker,
+sees it).
 
 Workers die with the main process, however it dies (``kill -9`` included), so that no orphan
 holds a few hundred MB and the queue's semaphores (and multiprocessing's resource tracker, which
@@ -31,8 +35,9 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from multiprocessing import resource_tracker
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -43,12 +48,14 @@ from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import Job, prepare_job
 from poutine_label.pipeline.rows import frame_row
 from poutine_label.pipeline.sharding import Shard, stable_bucket
+from poutine_label.pipeline.stopping import STOP_SIGNALS
 from poutine_label.plugins import Reader, ReaderOptions, SamplingParams, open_reader
 from poutine_label.prompts import UnknownVariantError, load_prompt
 
 NO_FUTURE_REASON = "no ground-truth future trajectory (the annotation prompt needs one)"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 WATCHDOG_PERIOD_S = 1.0
+QUEUE_WAIT_S = 0.25  # how long the run waits on the workers' queue before it looks for a stop
 ORPHAN_EXIT_CODE = 3  # what a worker exits with when it finds its parent gone
 
 
@@ -256,8 +263,11 @@ def die_with_parent(parent: int, period_s: float = WATCHDOG_PERIOD_S) -> None:
 
 
 def _worker_main(spec: FeedSpec, worker: int, workers: int, out: Any, parent: int) -> None:
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):  # blocked by the parent while it started us
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     die_with_parent(parent)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         for event in frame_events(spec, worker, workers):
             out.put(event)
@@ -276,7 +286,9 @@ class Feeder:
         self._procs: list[Any] = []
         self._queue: Any = None
 
-    def events(self) -> Iterator[Event]:
+    def events(self, until: Callable[[], bool] = lambda: False) -> Iterator[Event]:
+        """The events, until every worker is done, or ``until()`` is true while waiting on them
+        (the run is stopping: a worker that died meanwhile is not reported as a crash)."""
         if self.workers <= 0:
             yield from frame_events(self.spec)
             return
@@ -291,13 +303,16 @@ class Feeder:
             )
             for i in range(self.workers)
         ]
-        for proc in self._procs:
-            proc.start()
+        self._start_workers()
         running = set(range(self.workers))
         while running:
+            if until():
+                return
             try:
-                event = self._queue.get(timeout=1.0)
+                event = self._queue.get(timeout=QUEUE_WAIT_S)
             except queue_mod.Empty:
+                if until():
+                    return
                 dead = [
                     i
                     for i in running
@@ -314,10 +329,27 @@ class Feeder:
                 running.discard(event.worker)
             yield event
 
+    def _start_workers(self) -> None:
+        """Start the workers with the stop signals blocked (they ignore them before unblocking);
+        a signal that comes meanwhile waits, and reaches this process once they are started."""
+        blocked = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+        previous: set[int | signal.Signals] = set()
+        if blocked:
+            # Starting multiprocessing's resource tracker unblocks SIGINT and SIGTERM afterwards:
+            # start it (when it is not running) before blocking them.
+            resource_tracker.ensure_running()
+            previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            for proc in self._procs:
+                proc.start()
+        finally:
+            if blocked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
     def close(self) -> None:
         for proc in self._procs:
             if proc.is_alive():
-                proc.terminate()
+                proc.kill()  # SIGTERM is ignored by the workers (see the module docstring)
         for proc in self._procs:
             proc.join(timeout=5)
         if self._queue is not None:

@@ -8,12 +8,15 @@ once with the next attempt's sampling. The writer flushes atomic Parquet parts e
 ``flush_rows`` rows or ``flush_seconds`` seconds. The engine is loaded when the first job needs
 it, so re-opening a finished run costs only the done-set lookup.
 
-Stopping:
+Stopping (``stopping.py``; SIGINT, SIGTERM and SIGHUP alike):
 
-* Ctrl-C once: no new frame is admitted; the requests in flight are answered (their retries
-  included) and written, the writer flushes, the run record says ``interrupted`` and the CLI
-  exits with 130;
-* Ctrl-C twice: stop at once (the answers already received are still flushed);
+* the first signal: no new frame is admitted (also while the run waits for room in a full
+  engine, or for the feeder); the requests in flight are answered (their retries included) and
+  written for at most ``grace_s`` (``run --grace-s``, 25 s), the writer flushes, the run record
+  says ``interrupted`` and names the signal (``stopped_by``), and the CLI exits with 128 + the
+  signal's number (130, 143, 129);
+* a second signal, or the end of the grace period: stop at once (the answers already received
+  are still flushed; the requests left in flight are counted as ``abandoned`` and stay to do);
 * ``kill -9``: at most the rows not yet flushed are lost; every part on disk is complete (they are
   renamed into place), and the next run skips what is stored and completes the set.
 
@@ -39,9 +42,7 @@ import contextlib
 import json
 import os
 import platform
-import signal
 import socket
-import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -72,6 +73,7 @@ from poutine_label.pipeline.feeder import (
 from poutine_label.pipeline.jobs import Job
 from poutine_label.pipeline.rows import Provenance, caption_row, failure_row, issue_row
 from poutine_label.pipeline.sharding import Shard
+from poutine_label.pipeline.stopping import DEFAULT_GRACE_S, StopSignals, signal_name
 from poutine_label.plugins import (
     Engine,
     EngineConfig,
@@ -121,6 +123,7 @@ class RunConfig:
     shard: Shard = field(default_factory=Shard)
     workers: int = 0
     queue_size: int = 64
+    grace_s: float | None = DEFAULT_GRACE_S  # after a stop signal, drain for at most this long
     # run --executor ray (pipeline/ray_executor.py); the local executor ignores these
     executor: str = "local"  # local | ray
     ray_address: str | None = None  # None: RAY_ADDRESS, else a running local cluster, else a new one
@@ -128,6 +131,7 @@ class RunConfig:
     ray_partitions: int | None = None  # None: the cluster's CPUs
     ray_batch_size: int | None = None  # None: max_in_flight, else 64
     gpus_per_actor: float | None = None  # None: from the engine (ray_executor.engine_resources)
+    cpus_per_actor: float | None = None  # None: 1 (ray_executor.engine_resources)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -149,6 +153,7 @@ class RunConfig:
             "redo": sorted(self.redo),
             "shard": {"index": self.shard.index, "count": self.shard.count},
             "workers": self.workers,
+            "grace_s": self.grace_s,
             "executor": self.executor,
             **(
                 {
@@ -157,6 +162,7 @@ class RunConfig:
                     "ray_partitions": self.ray_partitions,
                     "ray_batch_size": self.ray_batch_size,
                     "gpus_per_actor": self.gpus_per_actor,
+                    "cpus_per_actor": self.cpus_per_actor,
                 }
                 if self.executor == "ray"
                 else {}
@@ -181,7 +187,9 @@ class RunReport:
     completion_tokens: int = 0
     image_tokens: int = 0
     elapsed_s: float = 0.0
+    abandoned: int = 0  # requests in flight when the run stopped at once (their frames stay to do)
     status: str = "running"  # running | completed | interrupted | failed (| crashed, set by others)
+    stopped_by: str | None = None  # the signal that interrupted the run (SIGINT, SIGTERM, SIGHUP)
     error: str | None = None
     issues: list[str] = field(default_factory=list)
     not_stored: list[str] = field(default_factory=list)  # one line per rejected row
@@ -205,28 +213,6 @@ def package_versions() -> dict[str, str]:
         with contextlib.suppress(metadata.PackageNotFoundError):
             versions[name] = metadata.version(name)
     return versions
-
-
-class _StopSignal:
-    """First SIGINT asks to stop after the chunk in flight; the second raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous: Any = None
-
-    def __enter__(self) -> _StopSignal:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __exit__(self, *exc: object) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
 
 
 class CaptionRun:
@@ -343,6 +329,7 @@ class CaptionRun:
             },
             "elapsed_s": round(self.report.elapsed_s, 3),
             "status": self.report.status,
+            "stopped_by": self.report.stopped_by,
             "error": self.report.error,
         }
 
@@ -404,81 +391,110 @@ class CaptionRun:
 
     def _execute_locked(self, store: CaptionStore, locks: RunLocks, started_at: str) -> RunReport:
         cfg = self.config
-        spec = self._locked_spec(store, locks)
-        writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
-        store.write_run(self._run_record(started_at))
-        # --limit means "the first N frames": keep the reader's order, in this process.
-        feeder = Feeder(
-            spec,
-            workers=0 if cfg.limit is not None else cfg.workers,
-            queue_size=cfg.queue_size,
-        )
-        answering = AnswerStream(
-            self._engine_for_run,
-            max_in_flight=cfg.max_in_flight,
-            retry=cfg.retry,
-            sampling=cfg.sampling,
-            schema=self.schema,
-            on_answer=lambda job, answer: self._write_answer(job, answer, writer),
-        )
-        try:
-            with _StopSignal() as stop:
-                for event in feeder.events():
-                    if isinstance(event, IssueEvent):
-                        issue = event.issue
-                        self.report.bad_input += 1
-                        self.report.issues.append(str(issue))
-                        if cfg.strict:
-                            raise DatasetError(
-                                issue.file, issue.record, issue.reason, hint="drop --strict to skip bad input"
-                            )
-                        writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
-                    elif isinstance(event, CrashEvent):
-                        raise FeederError(event.worker, event.text)
-                    elif isinstance(event, SkippedEvent):
-                        self.report.frames_seen += 1
-                        self.report.skipped += 1
-                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
-                    elif isinstance(event, DoneEvent):
-                        self.report.frames_seen += 1
-                        self.report.already_done += 1
-                    elif isinstance(event, JobEvent):
-                        if cfg.limit is not None and self.report.submitted >= cfg.limit:
-                            break
-                        self.report.frames_seen += 1
-                        writer.add("frames", {**event.frame_row, "run_id": self.run_id})
-                        if answering.submit(event.job):
-                            self.report.submitted += 1
-                        else:  # the same caption id is in flight (a frame listed twice)
-                            self.report.duplicates += 1
-                    answering.poll()
-                    if stop.requested:
-                        break
-                    if not isinstance(event, JobEvent):
-                        self._notify()
-                # Ctrl-C (once) or the end of the frames: nothing new is admitted, what is in
-                # flight is answered and written.
-                answering.drain()
-                self.report.status = "interrupted" if stop.requested else "completed"
-        except KeyboardInterrupt:
-            self.report.status = "interrupted"
-            raise
-        except Exception as exc:
-            self.report.status = "failed"
-            self.report.error = str(exc) if isinstance(exc, EngineError) else f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            answering.close()
-            feeder.close()
-            writer.close()
-            self._count_rejected(writer)
-            if self._engine is not None:
-                self._engine.close()
-            self._notify()
+        # From here a stop signal is the run's: one that comes while the done set is read stops
+        # the run before it admits anything (the record then says `interrupted`).
+        with StopSignals(cfg.grace_s) as stop:
+            try:
+                spec = self._locked_spec(store, locks)
+            except KeyboardInterrupt:  # stopped at once before anything was written
+                self.report.status = "interrupted"
+                self._stopping(stop)
+                raise RunInterrupted(self.report, stop.signum) from None
+            writer = store.writer(self.run_id, flush_rows=cfg.flush_rows, flush_seconds=cfg.flush_seconds)
             store.write_run(self._run_record(started_at))
+            # --limit means "the first N frames": keep the reader's order, in this process.
+            feeder = Feeder(
+                spec,
+                workers=0 if cfg.limit is not None else cfg.workers,
+                queue_size=cfg.queue_size,
+            )
+            answering = AnswerStream(
+                self._engine_for_run,
+                max_in_flight=cfg.max_in_flight,
+                retry=cfg.retry,
+                sampling=cfg.sampling,
+                schema=self.schema,
+                # a stop-at-once waits for the end of the answer being written (row and counts)
+                on_answer=lambda job, answer: stop.call_shielded(self._write_answer, job, answer, writer),
+            )
+            try:
+                self._feed(feeder, answering, writer, stop)
+                # A stop signal (once) or the end of the frames: nothing new is admitted, what is
+                # in flight is answered and written (for at most the grace period after a signal).
+                answering.drain(lambda: self._stopping(stop))
+                self.report.status = "interrupted" if stop.requested else "completed"
+            except KeyboardInterrupt:  # a second signal, the grace period over, or Ctrl-C elsewhere
+                self.report.status = "interrupted"
+            except Exception as exc:
+                self.report.status = "failed"
+                self.report.error = (
+                    str(exc) if isinstance(exc, EngineError) else f"{type(exc).__name__}: {exc}"
+                )
+                raise
+            finally:
+                stop.disarm()  # nothing interrupts the flush
+                self.report.abandoned = len(answering.jobs)  # in flight, never answered: still to do
+                self._stopping(stop)
+                answering.close()
+                feeder.close()
+                writer.close()
+                self._count_rejected(writer)
+                if self._engine is not None:
+                    self._engine.close()
+                self._notify()
+                store.write_run(self._run_record(started_at))
         if self.report.status == "interrupted":
-            raise RunInterrupted(self.report)
+            raise RunInterrupted(self.report, stop.signum)
         return self.report
+
+    def _feed(self, feeder: Feeder, answering: AnswerStream, writer: StoreWriter, stop: StopSignals) -> None:
+        """Admit the feeder's frames into the engine until they end or a stop is requested."""
+        cfg = self.config
+        for event in feeder.events(until=lambda: stop.requested):
+            if isinstance(event, IssueEvent):
+                issue = event.issue
+                self.report.bad_input += 1
+                self.report.issues.append(str(issue))
+                if cfg.strict:
+                    raise DatasetError(
+                        issue.file, issue.record, issue.reason, hint="drop --strict to skip bad input"
+                    )
+                writer.add("frames", issue_row(issue, cfg.dataset, self.run_id))
+            elif isinstance(event, CrashEvent):
+                raise FeederError(event.worker, event.text)
+            elif isinstance(event, SkippedEvent):
+                self.report.frames_seen += 1
+                self.report.skipped += 1
+                writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+            elif isinstance(event, DoneEvent):
+                self.report.frames_seen += 1
+                self.report.already_done += 1
+            elif isinstance(event, JobEvent):
+                if cfg.limit is not None and self.report.submitted >= cfg.limit:
+                    break
+                # A full engine is waited on here: a signal meanwhile admits nothing more.
+                if not answering.wait_for_room(lambda: stop.requested):
+                    break
+                self.report.frames_seen += 1
+                writer.add("frames", {**event.frame_row, "run_id": self.run_id})
+                if answering.submit(event.job):
+                    self.report.submitted += 1
+                else:  # the same caption id is in flight (a frame listed twice)
+                    self.report.duplicates += 1
+            answering.poll()
+            if stop.requested:
+                break
+            if not isinstance(event, JobEvent):
+                self._notify()
+        self._stopping(stop)
+
+    def _stopping(self, stop: StopSignals) -> float | None:
+        """Seconds left to drain after a stop signal (None: none came, or no bound); the first time
+        a signal is seen, the report names it and the progress hears of it (in this thread)."""
+        if stop.requested and self.report.stopped_by is None:
+            self.report.stopped_by = signal_name(stop.signum)
+            self._notify()
+        return stop.remaining_s()
 
 
 class FeederError(PoutineError):
@@ -495,11 +511,13 @@ class FeederError(PoutineError):
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Raised after a drained stop (first Ctrl-C); carries the report of what was done."""
+    """Raised after a run stopped on a signal (drained, or at once); carries the report of what
+    was done and the first signal (``signum``; None for a KeyboardInterrupt raised otherwise)."""
 
-    def __init__(self, report: RunReport) -> None:
+    def __init__(self, report: RunReport, signum: int | None = None) -> None:
         super().__init__("interrupted")
         self.report = report
+        self.signum = signum
 
 
 def check_plugin_options(config: RunConfig) -> None:
