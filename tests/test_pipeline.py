@@ -138,3 +138,30 @@ def test_run_record_has_provenance(demo_dataset, tmp_path, scripted_engine):
     record = json.loads((tmp_path / "s" / "runs" / f"{report.run_id}.json").read_text())
     assert record["config"]["engine"] == "scripted" and record["versions"]["poutine-label"]
     assert record["count_captions"] == 6 and record["status"] == "completed" and record["host"]
+
+
+def test_a_full_disk_at_the_last_flush_fails_the_run_with_its_record_and_a_rerun_completes(
+    demo_dataset, tmp_path, scripted_engine, monkeypatch
+):
+    """The store refuses the final flush (ENOSPC): the run still closes its engine and writes its
+    record (`failed`, naming the full disk), raises the one-line store error, and the rows it could
+    not write are to do again."""
+    import errno
+
+    from poutine_label.errors import StoreError
+
+    store_dir = tmp_path / "store"
+
+    def full(table, where, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr("poutine_label.store.writer.pq.write_table", full)
+        with pytest.raises(StoreError, match="disk full writing"):
+            run(config(demo_dataset, store_dir))
+    store = CaptionStore.open(store_dir)
+    assert store.count("captions") == 0
+    status, error = store.connect().execute("SELECT status, error FROM runs").fetchone()
+    assert status == "failed" and "disk full writing" in error
+    report = run(config(demo_dataset, store_dir))
+    assert (report.status, report.captions, report.already_done) == ("completed", 6, 0)

@@ -55,7 +55,7 @@ from typing import Any
 from poutine_label import __version__
 from poutine_label.answers import Answer, RetryPolicy
 from poutine_label.audit.flags import check_rows, prepare_redo
-from poutine_label.errors import ConfigError, DatasetError, EngineError, PoutineError
+from poutine_label.errors import ConfigError, DatasetError, EngineError, PoutineError, StoreError
 from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
@@ -417,6 +417,7 @@ class CaptionRun:
                 # a stop-at-once waits for the end of the answer being written (row and counts)
                 on_answer=lambda job, answer: stop.call_shielded(self._write_answer, job, answer, writer),
             )
+            close_error: StoreError | None = None  # the store refused the last flush or the record
             try:
                 self._feed(feeder, answering, writer, stop)
                 # A stop signal (once) or the end of the frames: nothing new is admitted, what is
@@ -437,12 +438,22 @@ class CaptionRun:
                 self._stopping(stop)
                 answering.close()
                 feeder.close()
-                writer.close()
+                try:
+                    writer.close()
+                except StoreError as exc:  # a full disk: the rows not written stay to do
+                    close_error = exc
+                    if self.report.status != "failed":
+                        self.report.status, self.report.error = "failed", str(exc)
                 self._count_rejected(writer)
                 if self._engine is not None:
                     self._engine.close()
                 self._notify()
-                store.write_run(self._run_record(started_at))
+                try:
+                    store.write_run(self._run_record(started_at))
+                except StoreError as exc:  # the record stays `running`; the next run marks it crashed
+                    close_error = close_error or exc
+        if close_error is not None:  # raised here only when nothing else is being raised
+            raise close_error
         if self.report.status == "interrupted":
             raise RunInterrupted(self.report, stop.signum)
         return self.report
