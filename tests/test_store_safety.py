@@ -204,21 +204,22 @@ def test_links_in_the_store_are_left_out_and_their_targets_untouched(tmp_path, r
     opened = CaptionStore.open(store.root)
     with pytest.warns(StoreWarning, match="symbolic link"):
         assert opened.count("captions") == 2
-    with pytest.warns(StoreWarning):  # the CLI says so too
-        query = runner.invoke(
-            app,
-            [
-                "inspect",
-                "sql",
-                "SELECT count(*) AS n FROM captions",
-                "--store",
-                str(store.root),
-                "--format",
-                "json",
-            ],
-        )
+    query = runner.invoke(  # the CLI says so too, one line per warning on stderr
+        app,
+        [
+            "inspect",
+            "sql",
+            "SELECT count(*) AS n FROM captions",
+            "--store",
+            str(store.root),
+            "--format",
+            "json",
+        ],
+    )
     assert query.exit_code == 0, query.output
     assert json.loads(query.stdout) == [{"n": 2}]
+    warned = [line for line in query.stderr.splitlines() if "left out of the views" in line]
+    assert warned and all(line.startswith("warning: ") and "symbolic link" in line for line in warned)
     report = maint.check(store.root)
     assert not report["ok"] and sorted(item["path"] for item in report["linked"]) == [
         "captions/evil",

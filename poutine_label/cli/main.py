@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import sys
+import warnings
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import typer
@@ -11,9 +15,11 @@ from poutine_label import __version__
 from poutine_label.cli import datasets, engines, export, inspect, store
 from poutine_label.cli.demo import demo_command
 from poutine_label.cli.errors import EXIT_INTERRUPTED, report_exception
+from poutine_label.cli.output import safe_text
 from poutine_label.cli.prompt import prompt_command
 from poutine_label.cli.run import run_command
 from poutine_label.cli.score import score_command
+from poutine_label.store import StoreWarning
 
 if TYPE_CHECKING:
     # typer vendors click and does not re-export the base Context that TyperGroup.invoke takes
@@ -21,12 +27,32 @@ if TYPE_CHECKING:
     from typer._click import Context as ClickContext
 
 
+@contextlib.contextmanager
+def one_line_store_warnings() -> Iterator[None]:
+    """A :class:`StoreWarning` (parts left out of the views) as one escaped line on stderr,
+    ``warning: ...``, instead of Python's two-line format; other warnings as before."""
+    previous = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
+        if issubclass(category, StoreWarning):
+            print(f"warning: {safe_text(message)}", file=sys.stderr)
+        else:
+            previous(message, category, *args, **kwargs)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
 class PoutineGroup(TyperGroup):
     """Turns library errors into one-line messages with a next step and a documented exit code."""
 
     def invoke(self, ctx: ClickContext) -> Any:
         try:
-            return super().invoke(ctx)
+            with one_line_store_warnings():
+                return super().invoke(ctx)
         except (typer.Exit, typer.Abort, typer.TyperException):
             raise
         except BrokenPipeError:  # stdout closed early (| head): not an error
