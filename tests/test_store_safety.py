@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -323,3 +324,42 @@ def test_a_full_disk_during_compaction_changes_nothing(tmp_path, monkeypatch, ru
     assert store.parts("captions") == parts and not list(store.root.rglob("*.tmp"))
     assert not list(store.root.glob("compaction-*.json")) and maint.check(store.root)["ok"]
     assert CaptionStore.open(store.root).count("captions") == 2
+
+
+def _create_at_once(root: str, barrier: Any, out: Any) -> None:
+    barrier.wait()
+    try:
+        out.put(("ok", CaptionStore.open(root, create=True).store_id))
+    except Exception as exc:  # reported to the test, which names it
+        out.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def test_processes_creating_one_store_at_once_make_one_store_with_one_id(tmp_path):
+    """Shards of an array job start together on a new --store: every one opens the same store
+    (none sees another's half-written format file as "files but no poutine-store.json"), and all
+    stamp their parts with one id (two ids would make one shard's parts foreign)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    n = 6
+    for attempt in range(3):
+        root = tmp_path / f"new-{attempt}" / "store"
+        barrier, out = ctx.Barrier(n), ctx.Queue()
+        procs = [ctx.Process(target=_create_at_once, args=(str(root), barrier, out)) for _ in range(n)]
+        for proc in procs:
+            proc.start()
+        results = [out.get(timeout=120) for _ in procs]
+        for proc in procs:
+            proc.join(timeout=60)
+        assert all(kind == "ok" for kind, _ in results), results
+        assert len({store_id for _, store_id in results}) == 1 and results[0][1]
+        assert CaptionStore.open(root).store_id == results[0][1]
+
+
+def test_a_folder_of_other_files_is_no_store_and_gets_no_locks_folder(tmp_path):
+    folder = tmp_path / "home"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(StoreError, match=r"holds files but no poutine-store\.json"):
+        CaptionStore.open(folder, create=True)
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]

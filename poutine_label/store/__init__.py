@@ -52,15 +52,19 @@ from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
     FORMAT_VERSION,
+    LOCKS,
     RUNS,
     TABLES,
+    TMP_SUFFIX,
     part_files,
     run_path,
 )
 from poutine_label.store.meta import (
     FormatFileError,
     ensure_store_id,
+    meta_gate,
     new_meta,
+    only_the_gate,
     read_meta,
     rebuild_meta,
     write_meta,
@@ -150,6 +154,16 @@ def _not_a_store(root: Path) -> StoreError:
     )
 
 
+def _being_created(entry: Path) -> bool:
+    """``entry`` is what a store being created (by this or another process) may hold."""
+    name = entry.name
+    return (
+        name in (LOCKS, RUNS, *TABLES)
+        or name == FORMAT_FILE
+        or (name.startswith(FORMAT_FILE + ".") and name.endswith(TMP_SUFFIX))
+    )
+
+
 class CaptionStore:
     """A store directory. Use :meth:`open` for an existing store and :meth:`create` for a new one."""
 
@@ -201,26 +215,29 @@ class CaptionStore:
         """
         root = Path(root)
         meta_path = root / FORMAT_FILE
-        if meta_path.is_file():
-            try:
-                return cls.open(root)
-            except FormatFileError:
-                if not adopt:
-                    raise
-            rebuild_meta(root, quarantine_stamp())
-            return cls.open(root)
-        if root.is_dir() and any(root.iterdir()):
-            if not adopt:
-                raise _not_a_store(root)
-            rebuild_meta(root, quarantine_stamp())
-            return cls.open(root)
+        if root.is_dir() and not adopt and any(not _being_created(entry) for entry in root.iterdir()):
+            raise _not_a_store(root)  # before the gate: a folder of other files gets no locks/ folder
         root.mkdir(parents=True, exist_ok=True)
-        meta = new_meta()
-        write_meta(root, meta)
-        for table in TABLES:
-            (root / table).mkdir(exist_ok=True)
-        (root / RUNS).mkdir(exist_ok=True)
-        return cls(root, meta)
+        with meta_gate(root):  # two processes creating one store at once: one store, one id
+            if meta_path.is_file():
+                try:
+                    return cls.open(root)
+                except FormatFileError:
+                    if not adopt:
+                        raise
+                rebuild_meta(root, quarantine_stamp())
+                return cls.open(root)
+            if any(not only_the_gate(entry) for entry in root.iterdir()):
+                if not adopt:
+                    raise _not_a_store(root)
+                rebuild_meta(root, quarantine_stamp())
+                return cls.open(root)
+            meta = new_meta()
+            write_meta(root, meta)
+            for table in TABLES:
+                (root / table).mkdir(exist_ok=True)
+            (root / RUNS).mkdir(exist_ok=True)
+            return cls(root, meta)
 
     @property
     def store_id(self) -> str | None:

@@ -21,6 +21,7 @@ import json
 import re
 import uuid
 from collections import Counter
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -109,14 +110,41 @@ def write_meta(root: Path, meta: dict[str, Any]) -> None:
     )
 
 
+GATE = "meta.gate"
+
+
+@contextlib.contextmanager
+def meta_gate(root: Path) -> Iterator[None]:
+    """The short exclusive lock under which the format file is created or given its id
+    (``locks/meta.gate``): two processes creating one store at once make one store, one id."""
+    key = str(Path(root).resolve())
+    if key in _held_gates:  # re-entered by this process (open() inside create()): held already
+        yield
+        return
+    (root / LOCKS).mkdir(parents=True, exist_ok=True)
+    with open(root / LOCKS / GATE, "a+b") as gate:
+        fcntl.flock(gate.fileno(), fcntl.LOCK_EX)
+        _held_gates.add(key)
+        try:
+            yield
+        finally:
+            _held_gates.discard(key)
+
+
+_held_gates: set[str] = set()
+
+
+def only_the_gate(entry: Path) -> bool:
+    """``entry`` (of a store's folder) is the locks folder holding nothing but the gate."""
+    return entry.name == LOCKS and entry.is_dir() and {p.name for p in entry.iterdir()} <= {GATE}
+
+
 def ensure_store_id(root: Path, meta: dict[str, Any]) -> str | None:
     """The store's id, given to a store that has none (None when it may not be written here)."""
     if isinstance(meta.get("store_id"), str):
         return str(meta["store_id"])
     try:
-        (root / LOCKS).mkdir(exist_ok=True)
-        with open(root / LOCKS / "meta.gate", "a+b") as gate:
-            fcntl.flock(gate.fileno(), fcntl.LOCK_EX)
+        with meta_gate(root):
             current = read_meta(root)  # another process may have given it one meanwhile
             if not isinstance(current.get("store_id"), str):
                 current["store_id"] = uuid.uuid4().hex
