@@ -204,6 +204,7 @@ def test_the_grace_period_bounds_the_drain(larger_dataset, tmp_path, site):
 
 def test_signals_inside_a_shielded_section_wait_for_its_end():
     """Unit level: the stop-at-once is deferred to the end of a shielded write, never dropped."""
+    before = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or what an earlier test left (ray.init)
     with StopSignals(grace_s=None) as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.requested and stop.signum == signal.SIGTERM and stop.remaining_s() is None
@@ -214,7 +215,7 @@ def test_signals_inside_a_shielded_section_wait_for_its_end():
         assert done == ["the whole section ran"]
         stop.disarm()
         os.kill(os.getpid(), signal.SIGINT)  # flushing: noted, nothing raised
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is before  # given back as it was
 
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

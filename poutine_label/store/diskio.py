@@ -23,6 +23,8 @@ from poutine_label.errors import StoreError
 from poutine_label.store.layout import QUARANTINE
 
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+# what flock raises on a file system mounted without it (Lustre without -o flock, some NFS)
+NO_FLOCK_ERRNOS = frozenset({errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOLCK, errno.EINVAL})
 
 
 def fsync_dir(path: Path) -> None:

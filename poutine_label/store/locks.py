@@ -35,7 +35,6 @@ different shard indices anyway, which is the documented way to split a job.
 from __future__ import annotations
 
 import contextlib
-import errno
 import fcntl
 import json
 import os
@@ -49,7 +48,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from poutine_label.errors import StoreError
-from poutine_label.store.diskio import write_atomic
+from poutine_label.store.diskio import NO_FLOCK_ERRNOS, write_atomic
 from poutine_label.store.integrity import run_records
 from poutine_label.store.layout import LOCKS, STORE_LOCK
 
@@ -57,7 +56,7 @@ GATE_NAME = "gate"
 SHARD_GLOB = "shard-*of*.lock"
 CRASHED_ERROR = "the process stopped without closing the run (killed?)"
 # errno values of a file system without working flock (Lustre noflock: ENOSYS).
-_NO_FLOCK = {errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOLCK, errno.EINVAL}
+_NO_FLOCK = NO_FLOCK_ERRNOS
 
 
 @dataclass(frozen=True)

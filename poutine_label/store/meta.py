@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from poutine_label import __version__
 from poutine_label.errors import StoreError
-from poutine_label.store.diskio import Quarantine, write_atomic
+from poutine_label.store.diskio import NO_FLOCK_ERRNOS, Quarantine, write_atomic
 from poutine_label.store.integrity import part_problem, part_stamp
 from poutine_label.store.layout import (
     FORMAT_FILE,
@@ -123,7 +123,11 @@ def meta_gate(root: Path) -> Iterator[None]:
         return
     (root / LOCKS).mkdir(parents=True, exist_ok=True)
     with open(root / LOCKS / GATE, "a+b") as gate:
-        fcntl.flock(gate.fileno(), fcntl.LOCK_EX)
+        try:
+            fcntl.flock(gate.fileno(), fcntl.LOCK_EX)
+        except OSError as exc:  # no flock on this file system: unguarded (the run's locks warn)
+            if exc.errno not in NO_FLOCK_ERRNOS:
+                raise
         _held_gates.add(key)
         try:
             yield
