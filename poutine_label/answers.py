@@ -15,9 +15,10 @@ failure; token counts that are not integers in ``[0, 2**31 - 1]`` and latencies 
 finite non-negative numbers are left out (``None``), so a report only ever adds validated counts.
 The JSON parse (``poutine_label.untrusted.strict_json``) refuses duplicate keys (a ``schema``
 failure: the last value would win silently) and nesting too deep to parse (``invalid_json``, never
-a ``RecursionError``); an answer that is not valid Unicode (a lone surrogate) is ``invalid_json``,
-and a validated answer whose text holds control characters (NUL, ANSI escapes) is a ``model``
-failure: such text is never a caption.
+a ``RecursionError``); an answer that is not valid Unicode (a lone surrogate, which no store can hold) is
+``invalid_json``. Control characters (NUL, ANSI escapes) that JSON escapes in a valid answer are
+kept as the model wrote them (the store holds them; every human-readable output escapes them,
+``cli/output.py``): a caption is what the model said, never an edited copy.
 
 A request that fails is sent again, up to ``RetryPolicy.max_attempts`` in all, with the sampling
 temperature raised by ``temperature_step`` per attempt (a greedy retry would repeat itself) and a
@@ -28,7 +29,6 @@ is never stored as a caption (the row builders cap and escape that raw text for 
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -54,10 +54,9 @@ from poutine_label.untrusted import UntrustedJSON, bounded_repr, strict_json, ty
 
 # A finish reason is a short word ("stop", "length", "tool_calls", a server's own); longer is not one.
 MAX_FINISH_REASON_CHARS = 64
+
+
 # Control characters have no place in a caption's prose (tab and newline aside).
-_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
-
-
 @dataclass(frozen=True)
 class RetryPolicy:
     max_attempts: int = 3
@@ -165,15 +164,6 @@ def validate_answer(
         annotation = Annotation.model_validate(obj)
     except pydantic.ValidationError as exc:
         return Verdict(None, REASON_MODEL, _first_error(exc))
-    for string in _strings(annotation.model_dump(mode="json")):
-        control = _CONTROL.search(string)
-        if control is not None:
-            return Verdict(
-                None,
-                REASON_MODEL,
-                f"the answer's text holds the control character U+{ord(control.group()):04X} "
-                f"at character {control.start()}",
-            )
     return Verdict(annotation)
 
 

@@ -63,6 +63,15 @@ def answer_text(n: int | str = 0, explanation: str | None = None) -> str:
     return json.dumps(answer(n, explanation), separators=(",", ":"))
 
 
+# valid answers whose text JSON-escapes control characters: captions, kept as the model wrote
+# them (a terminal is shown them escaped: tests/test_terminal_safety.py)
+ODD_BUT_VALID = {
+    "answer-escaped-nul": answer_text(explanation="A NUL \x00 in the explanation."),
+    "answer-ansi": answer_text(explanation="\x1b[31mRed\x1b[0m and \x1b]0;title\x07 text."),
+    "answer-c1": answer_text(explanation="A C1 control \x83 and a CSI \x9b2J in the text."),
+}
+
+
 def completion(content, finish="stop", usage=None) -> dict:
     return {
         "id": "chatcmpl-1",
@@ -119,18 +128,13 @@ def hostile_corpus() -> dict[str, tuple[Reply, str]]:
             Reply(body(completion(answer_text(explanation="A lone \ud800 surrogate in the text.")))),
             "invalid_json",
         ),
-        "answer-escaped-nul": (
-            Reply(body(completion(answer_text(explanation="A NUL \x00 in the explanation.")))),
-            "model",
-        ),
+        "answer-escaped-nul": (Reply(body(completion(ODD_BUT_VALID["answer-escaped-nul"]))), None),
         "content-raw-nul": (
             Reply(body(completion(answer_text()[:30] + "\x00" + answer_text()[30:]))),
             "invalid_json",
         ),
-        "answer-ansi": (
-            Reply(body(completion(answer_text(explanation="\x1b[31mRed\x1b[0m and \x1b]0;title\x07 text.")))),
-            "model",
-        ),
+        "answer-ansi": (Reply(body(completion(ODD_BUT_VALID["answer-ansi"]))), None),
+        "answer-c1": (Reply(body(completion(ODD_BUT_VALID["answer-c1"]))), None),
         "content-raw-ansi": (Reply(body(completion("\x1b[2J\x1b[H\x1b[31mnot json\x1b[0m"))), "invalid_json"),
         "body-duplicate-keys": (Reply(good[:-1] + b', "choices": []}'), "bad_response"),
         "answer-duplicate-keys": (
@@ -208,6 +212,10 @@ def test_each_hostile_response_is_a_named_failure_never_an_exception(by_case):
         assert retry is None and final is not None
         if name == "valid":
             assert final.ok and final.prompt_tokens == 100 and final.completion_tokens == 40
+            continue
+        if name in ODD_BUT_VALID:  # a caption, its text as the model wrote it
+            assert final.ok and final.raw_text == ODD_BUT_VALID[name], (name, final.reason, final.detail)
+            assert json.loads(ODD_BUT_VALID[name])["explanation"] == final.annotation.explanation
             continue
         assert not final.ok and final.annotation is None, name
         assert final.reason == hostile_corpus()[name][1], (name, final.reason, final.detail)
@@ -294,7 +302,10 @@ class MixedScript:
         if n % 2 == 0:
             self.valid.add(answer_text(n))
             return valid_reply(n)
-        return hostile_corpus()[self.names[(n // 2) % len(self.names)]][0]
+        name = self.names[(n // 2) % len(self.names)]
+        if name in ODD_BUT_VALID:
+            self.valid.add(ODD_BUT_VALID[name])
+        return hostile_corpus()[name][0]
 
 
 def run_measured(args: list[str], rss_file: Path) -> tuple[subprocess.CompletedProcess, int]:
@@ -469,14 +480,14 @@ def test_any_generation_result_becomes_a_caption_or_a_failure_the_store_takes(jo
 
 @settings(max_examples=int(os.environ.get("POUTINE_FUZZ_EXAMPLES", "300")), **FUZZ)
 @given(text=answer_texts)
-def test_a_caption_is_valid_unicode_without_control_characters(text):
+def test_a_caption_is_valid_unicode_and_says_what_the_answer_said(text):
     from poutine_label.answers import validate_answer
 
     verdict = validate_answer(text, "stop")
     if verdict.ok:
         explanation = verdict.annotation.explanation
-        explanation.encode("utf-8")
-        assert not any(ord(c) < 32 and c not in "\t\n\r" for c in explanation)
+        explanation.encode("utf-8")  # a store can hold it
+        assert explanation == json.loads(text)["explanation"]  # never an edited copy
     else:
         assert verdict.reason in REASONS and verdict.detail
 
