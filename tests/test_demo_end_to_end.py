@@ -94,36 +94,39 @@ def test_demo_run_stores_only_schema_valid_captions_and_is_idempotent(runner, de
     assert len(rows) == report["captions"] + report["failures"] == 6
     exported_summary = json.loads(exported.stdout)
     assert sum(len(r["messages"]) == 9 for r in rows) == exported_summary["cot"] == 3
-    check_readme_lengths_cover(exported_summary["lengths"])
+    check_guide_lengths_cover(exported_summary["lengths"])
 
 
-def _readme_numbers(pattern: str) -> list[int]:
-    text = (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+TRAINERS_GUIDE = Path(__file__).parent.parent / "docs" / "trainers.md"
+
+
+def _guide_numbers(pattern: str) -> list[int]:
+    text = TRAINERS_GUIDE.read_text(encoding="utf-8")
     found = [int(n) for n in re.findall(pattern, text)]
-    assert found, f"the README sets no {pattern}"
+    assert found, f"the trainers guide sets no {pattern}"
     return found
 
 
-def check_readme_lengths_cover(lengths: dict) -> None:
-    """The length limits the README's trainer commands set cover the demo's longest sample and prompt
+def check_guide_lengths_cover(lengths: dict) -> None:
+    """The length limits the trainer commands of docs/trainers.md set cover the demo's longest sample and prompt
     (counted with the demo model's tokenizer, whose small vocabulary counts more than Qwen's)."""
     assert lengths["text_tokens"].startswith("tokenizer ")
     sample_limits = [
-        *_readme_numbers(r"cutoff_len: (\d+)"),  # LLaMA-Factory
-        *_readme_numbers(r"(?s)swift sft .*?--max_length (\d+)"),  # ms-swift SFT
-        *_readme_numbers(r"data\.max_length=(\d+)"),  # verl SFT
-        *_readme_numbers(r"SFTConfig\(.*?max_length=(\d+)"),  # TRL
+        *_guide_numbers(r"cutoff_len: (\d+)"),  # LLaMA-Factory
+        *_guide_numbers(r"(?s)swift sft .*?--max_length (\d+)"),  # ms-swift SFT
+        *_guide_numbers(r"data\.max_length=(\d+)"),  # verl SFT
+        *_guide_numbers(r"SFTConfig\(.*?max_length=(\d+)"),  # TRL
     ]
     prompt_limits = [
-        *_readme_numbers(r"data\.max_prompt_length=(\d+)"),  # verl GRPO
-        *_readme_numbers(r"(?s)swift rlhf .*?--max_length (\d+)"),  # ms-swift GRPO (the prompt)
+        *_guide_numbers(r"data\.max_prompt_length=(\d+)"),  # verl GRPO
+        *_guide_numbers(r"(?s)swift rlhf .*?--max_length (\d+)"),  # ms-swift GRPO (the prompt)
     ]
     assert min(sample_limits) >= lengths["longest_sample_tokens"] > 0, (sample_limits, lengths)
     assert min(prompt_limits) >= lengths["longest_prompt_tokens"] > 0, (prompt_limits, lengths)
 
 
-def test_readme_trainer_commands_use_the_flags_of_the_versions_they_name():
-    text = (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+def test_the_trainer_commands_use_the_flags_of_the_versions_they_name():
+    text = TRAINERS_GUIDE.read_text(encoding="utf-8")
     for version in ("LLaMA-Factory 0.9.5", "ms-swift 4.6.0", "TRL 1.20.0", "verl 0.9.1"):
         assert version in text
     assert "--train_type" not in text.replace("(`--train_type` is rejected)", "")
