@@ -1,8 +1,10 @@
 """Prompt templates from ``prompts/`` and their rendering into chat messages.
 
 A prompt folder holds ``prompt.toml`` (template files, decimals, named variants) and Jinja templates.
-The annotation system prompt is the paper's text; its CoVLA variant changes the two phrases the
-paper's figure caption names. The user turn is rendered by ``user.jinja``: each image with its label
+The annotation system prompt is the paper's text; a variant fills the two phrases the paper's figure
+caption says were changed for CoVLA. The folder holds the ``default`` variants; a reader ships its
+own (``Reader.prompt_variants``: CoVLA's ``covla``), looked up in that reader alone when the variant
+is named after it. The user turn is rendered by ``user.jinja``: each image with its label
 (time offset and camera), then the intent and the trajectories as fixed-decimal text.
 
 Messages are OpenAI-style chat messages, typed in ``chat.py``. Image parts are
@@ -32,6 +34,7 @@ from poutine_label.errors import ConfigError
 from poutine_label.frames import Frame, View
 from poutine_label.hashing import content_hash
 from poutine_label.images import ImagePolicy, image_tokens
+from poutine_label.plugins import READERS_GROUP, PluginInfo, iter_plugins, plugins
 from poutine_label.resources import prompts_dir
 
 _IMAGE_SENTINEL = "\x00image:{index}\x00"
@@ -109,18 +112,20 @@ class UnknownVariantError(ConfigError):
     """A frame or option names a prompt variant the prompt folder does not have."""
 
 
+def _reader_variants(info: PluginInfo, name: str) -> dict[str, dict[str, str]]:
+    """The variants of prompt ``name`` that one installed reader ships (loads that reader alone)."""
+    shipped = getattr(info.load(), "prompt_variants", {}).get(name, {})
+    return {str(v): {str(k): str(x) for k, x in dict(variables).items()} for v, variables in shipped.items()}
+
+
 @lru_cache(maxsize=8)
 def shipped_variants(name: str) -> dict[str, tuple[str, dict[str, str]]]:
-    """The variants of prompt ``name`` that installed readers ship (``Reader.prompt_variants``), as
-    ``{variant: (reader, variables)}``. Two readers shipping one variant name differently is an
-    error naming both."""
-    from poutine_label.plugins import READERS_GROUP, iter_plugins
-
+    """The variants of prompt ``name`` that every installed reader ships (``Reader.prompt_variants``),
+    as ``{variant: (reader, variables)}``; this loads every reader (see :func:`shipped_variant`).
+    Two readers shipping one variant name differently is an error naming both."""
     found: dict[str, tuple[str, dict[str, str]]] = {}
     for info in iter_plugins(READERS_GROUP):
-        shipped = getattr(info.load(), "prompt_variants", {}).get(name, {})
-        for variant, variables in shipped.items():
-            values = {str(k): str(v) for k, v in dict(variables).items()}
+        for variant, values in _reader_variants(info, name).items():
             if variant in found and found[variant][1] != values:
                 raise ConfigError(
                     f"prompt {name!r}: readers {found[variant][0]!r} and {info.name!r} both ship a "
@@ -131,6 +136,20 @@ def shipped_variants(name: str) -> dict[str, tuple[str, dict[str, str]]]:
     return found
 
 
+@lru_cache(maxsize=32)
+def shipped_variant(name: str, variant: str) -> dict[str, str] | None:
+    """The variables of ``variant`` of prompt ``name`` as a reader ships it, or None. A variant named
+    after its reader (CoVLA's ``covla``) is that reader's, and only that reader is loaded; any other
+    name is looked up among every installed reader (:func:`shipped_variants`)."""
+    owner = plugins(READERS_GROUP).get(variant)
+    if owner is not None:
+        own = _reader_variants(owner, name).get(variant)
+        if own is not None:
+            return own
+    found = shipped_variants(name).get(variant)
+    return None if found is None else dict(found[1])
+
+
 def variant_variables(
     name: str, variant: str, variants: dict[str, Any], manifest_path: Path
 ) -> dict[str, str]:
@@ -139,12 +158,13 @@ def variant_variables(
     when neither has it."""
     if variant in variants:
         return {str(k): str(v) for k, v in dict(variants[variant]).items()}
-    shipped = shipped_variants(name)
-    if variant in shipped:
-        return dict(shipped[variant][1])
+    shipped = shipped_variant(name, variant)
+    if shipped is not None:
+        return shipped
     raise UnknownVariantError(
         f"prompt {name!r} has no variant {variant!r}",
-        hint=f"variants in {manifest_path}: {sorted(variants)}; shipped by readers: {sorted(shipped)}",
+        hint=f"variants in {manifest_path}: {sorted(variants)}; "
+        f"shipped by readers: {sorted(shipped_variants(name))}",
     )
 
 

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
 import pytest
 
 from poutine_label.errors import PluginError
@@ -14,6 +20,8 @@ from poutine_label.plugins import (
     plugins,
 )
 from poutine_label.testing.distributions import install_distribution, uninstall
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_builtins_are_registered_through_entry_points():
@@ -73,6 +81,80 @@ def test_allowlist_limits_third_party_distributions(tmp_path, monkeypatch):
     finally:
         monkeypatch.delenv("POUTINE_LABEL_PLUGINS")
         uninstall(site)
+
+
+def test_the_restriction_applies_to_every_distribution_but_the_core_first_party_readers_included(monkeypatch):
+    # the core names none of its plugins: poutine-label-covla is restricted like anyone's
+    monkeypatch.setenv("POUTINE_LABEL_PLUGINS", " Poutine_Label.WOD_E2E ,")  # names compare as PEP 503's
+    try:
+        readers = plugins(READERS_GROUP, refresh=True)
+        assert {"frames-jsonl", "wod-e2e"} <= set(readers) and "covla" not in readers
+        assert readers["frames-jsonl"].builtin and not readers["wod-e2e"].builtin
+        assert "transformers" in plugins(ENGINES_GROUP, refresh=True)  # the core's own engines stay
+        monkeypatch.delenv("POUTINE_LABEL_PLUGINS")
+        assert {"covla", "wod-e2e"} <= set(plugins(READERS_GROUP, refresh=True))
+    finally:
+        monkeypatch.delenv("POUTINE_LABEL_PLUGINS", raising=False)
+        plugins(READERS_GROUP, refresh=True)
+        plugins(ENGINES_GROUP, refresh=True)
+
+
+def _core_metadata(site: Path) -> None:
+    """The core's dist-info as a build backend writes it from this checkout's pyproject.toml (the
+    installed one may predate it): its extras as ``Provides-Extra`` and ``Requires-Dist; extra ==``,
+    its entry points as declared."""
+    project = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    lines = ["Metadata-Version: 2.4", f"Name: {project['name']}", f"Version: {project['version']}"]
+    lines += [f"Requires-Dist: {r}" for r in project["dependencies"]]
+    for extra, requirements in project["optional-dependencies"].items():
+        lines.append(f"Provides-Extra: {extra}")
+        lines += [f"Requires-Dist: {r}; extra == '{extra}'" for r in requirements]
+    dist = site / f"poutine_label-{project['version']}.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    groups = [
+        f"[{group}]\n" + "".join(f"{name} = {value}\n" for name, value in eps.items())
+        for group, eps in project["entry-points"].items()
+    ]
+    (dist / "entry_points.txt").write_text("\n".join(groups), encoding="utf-8")
+
+
+def test_a_missing_readers_hint_names_the_distribution_its_core_extra_requires(tmp_path):
+    from poutine_label.plugins import install_hint
+
+    site = tmp_path / "site"
+    _core_metadata(site)
+    # In a process that sees this metadata first, with the CoVLA distribution left out (as if it
+    # were not installed): the hint comes from the core's `covla` extra, in one line.
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(site), *sys.path]),
+        "POUTINE_LABEL_PLUGINS": "poutine-label-wod-e2e",
+    }
+    command = [sys.executable, "-m", "poutine_label", "datasets", "dump", "covla", "--root", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=120, check=False)
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert "no dataset named 'covla' is installed" in result.stderr
+    assert "pip install poutine-label-covla (or 'poutine-label[covla]')" in result.stderr
+    # a reader the core declares no extra for gets the list of what is installed, nothing to install
+    result = subprocess.run(
+        [*command[:5], "acme-fleet", *command[6:]],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert result.returncode != 0 and "no dataset named 'acme-fleet'" in result.stderr
+    assert "pip install" not in result.stderr and "frames-jsonl" in result.stderr
+    assert install_hint(ENGINES_GROUP, "covla") is None  # an extra names a reader, never an engine
+
+
+def test_a_runtime_extra_names_no_reader():
+    from poutine_label.plugins import install_hint
+
+    # the installed core's metadata: `ray` and `transformers` are extras, but of no reader
+    assert install_hint(READERS_GROUP, "ray") is None and install_hint(READERS_GROUP, "transformers") is None
 
 
 def test_a_plugin_that_fails_to_import_names_its_distribution(tmp_path):

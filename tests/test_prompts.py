@@ -111,9 +111,10 @@ class NightReader(FramesJsonlReader):
 
 def _forget_variants():
     """Drop the prompts and reader-shipped variants found so far (readers were just (un)installed)."""
-    from poutine_label.prompts import shipped_variants
+    from poutine_label.prompts import shipped_variant, shipped_variants
 
     shipped_variants.cache_clear()
+    shipped_variant.cache_clear()
     load_prompt.cache_clear()
 
 

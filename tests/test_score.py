@@ -106,3 +106,40 @@ def test_bad_predictions_are_counted_and_named(rated, tmp_path):
     (tmp_path / "y.jsonl").write_text("not json\n")
     bad = CliRunner().invoke(app, ["score", str(tmp_path / "y.jsonl"), "--root", str(truth.root)])
     assert bad.exit_code == 1 and "line 1" in bad.stderr
+
+
+def test_without_dataset_the_only_reader_with_rated_trajectories_is_inferred(rated, tmp_path, monkeypatch):
+    from poutine_label.plugins import READERS_GROUP, plugins
+    from poutine_label.testing.distributions import install_distribution, uninstall
+
+    truth, frames = rated
+    path = _write(
+        tmp_path / "p.jsonl", [{"key": frames[0].key, "trajectory": frames[0].preference[0][1][:20].tolist()}]
+    )
+    named = json.loads(_score(truth.root, path, "--dataset", "wod-e2e", "--format", "json").stdout)
+    inferred = json.loads(_score(truth.root, path, "--format", "json").stdout)  # wod-e2e: the only one
+    assert inferred == named and inferred["scored"] == 1
+
+    def fails(expected: str) -> None:
+        result = CliRunner().invoke(app, ["score", str(path), "--root", str(truth.root)])
+        assert result.exit_code == 1 and expected in result.stderr and "Traceback" not in result.output
+        assert "--dataset" in result.stderr
+
+    # a second reader with rated trajectories: which one is for the user to say
+    site = tmp_path / "site"
+    source = "from poutine_label_wod_e2e import WodE2EReader\nclass Rated(WodE2EReader):\n    pass\n"
+    install_distribution(
+        site, "acme-rated", {READERS_GROUP: {"acme-rated": "acme_rated:Rated"}}, {"acme_rated": source}
+    )
+    try:
+        fails("score: readers acme-rated, wod-e2e all have rated trajectories; name the dataset")
+    finally:
+        uninstall(site)
+    # none: the core names no dataset of its own to fall back on
+    monkeypatch.setenv("POUTINE_LABEL_PLUGINS", "poutine-label-covla")
+    try:
+        plugins(READERS_GROUP, refresh=True)
+        fails("score: no installed reader has rated trajectories; name the dataset")
+    finally:
+        monkeypatch.delenv("POUTINE_LABEL_PLUGINS")
+        plugins(READERS_GROUP, refresh=True)

@@ -9,7 +9,7 @@ import typer
 
 from poutine_label.cli.options import parse_kv
 from poutine_label.cli.output import OutputFormat, emit_json, safe_text, stderr, stdout, table
-from poutine_label.export.scoring import rated_frames, read_predictions, score_predictions
+from poutine_label.export.scoring import rated_dataset, rated_frames, read_predictions, score_predictions
 from poutine_label.export.source import DatasetSpec
 
 
@@ -20,8 +20,15 @@ def score_command(
             help="JSONL: one {key | frame_name | scenario_id+frame_index, trajectory | text} per line"
         ),
     ],
-    root: Annotated[Path, typer.Option("--root", help="dataset folder (the WOD-E2E release)")],
-    dataset: Annotated[str, typer.Option("--dataset", "-d", help="reader name")] = "wod-e2e",
+    root: Annotated[Path, typer.Option("--root", help="dataset folder (e.g. the WOD-E2E release)")],
+    dataset: Annotated[
+        str | None,
+        typer.Option(
+            "--dataset",
+            "-d",
+            help="reader name (default: the only installed reader whose frames carry rated trajectories)",
+        ),
+    ] = None,
     split: Annotated[
         list[str] | None, typer.Option("--split", help="split to read (repeatable; default all)")
     ] = None,
@@ -35,7 +42,7 @@ def score_command(
     "trajectory" is 20 x [x, y] at 4 Hz or 5 x [x, y] at 1 Hz; "text" is a model's raw answer
     ("Future trajectory: [x_1, y_1], ..."), parsed strictly. 1 Hz points are spline-upsampled.
     """
-    spec = DatasetSpec(dataset, root, extra=parse_kv(reader_opt, "--reader-opt"))
+    spec = DatasetSpec(rated_dataset(dataset), root, extra=parse_kv(reader_opt, "--reader-opt"))
     report = score_predictions(rated_frames(spec, split), read_predictions(predictions))
     data = report.to_json()
     problems = {k: v for k, v in data["problems"].items() if v}

@@ -9,6 +9,9 @@ used. A prediction is one JSON object per line naming its frame by ``key``
 parsed as the GRPO format reward parses it). 1 Hz points are upsampled to 4 Hz with the metrics'
 cubic spline through the origin.
 
+The dataset is the one named, else the only installed reader whose frames carry rated trajectories
+(``Reader.rated_trajectories``: WOD-E2E's); the core names none.
+
 The overall RFS is the unweighted mean of the per-category means, the challenge's ranking number;
 the plain mean over frames is reported beside it (see :mod:`poutine_label.metrics.aggregate`).
 """
@@ -36,6 +39,7 @@ from poutine_label.metrics import (
     upsample_1hz_to_4hz,
 )
 from poutine_label.metrics.aggregate import UNCATEGORISED
+from poutine_label.plugins import READERS_GROUP, iter_plugins
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,27 @@ class RatedFrame:
     frame_index: int
     category: str | None
     reference: RaterReference
+
+
+def rated_dataset(dataset: str | None) -> str:
+    """The reader to score on: ``dataset`` when given, else the only installed reader whose frames
+    carry rated trajectories (``Reader.rated_trajectories``); a :class:`ConfigError` when none or
+    several do."""
+    if dataset:
+        return dataset
+    rated = [
+        info.name for info in iter_plugins(READERS_GROUP) if getattr(info.load(), "rated_trajectories", False)
+    ]
+    if len(rated) == 1:
+        return rated[0]
+    which = (
+        f"readers {', '.join(rated)} all have rated trajectories"
+        if rated
+        else "no installed reader has rated trajectories"
+    )
+    raise ConfigError(
+        f"score: {which}; name the dataset", hint="--dataset NAME (poutine-label datasets list)"
+    )
 
 
 def rated_frames(spec: DatasetSpec, splits: Sequence[str] | None = None) -> dict[str, RatedFrame]:

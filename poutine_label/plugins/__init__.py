@@ -6,8 +6,13 @@ is the plugin's name (``wod-e2e``, ``vllm``); its object is a class implementing
 
 Discovery is lazy and happens once per process: listing plugins imports nothing, loading one
 imports only that module. Two entry points with the same name in one group are an error that names
-both distributions; nothing is silently renamed or shadowed. ``POUTINE_LABEL_PLUGINS`` (a comma
-list of distribution names) limits which third-party distributions are considered.
+both distributions; nothing is silently renamed or shadowed. The core names none of its plugins:
+every installed distribution is considered (the CoVLA and WOD-E2E readers, ``poutine-label-covla``
+and ``poutine-label-wod-e2e``, like anyone's) unless ``POUTINE_LABEL_PLUGINS`` (a comma list of
+distribution names) restricts them; the core's own distribution is always considered. A reader that
+is not installed is named in the core's metadata only: an extra of ``poutine-label`` named after the
+reader (``poutine-label[covla]``) requires the distribution that provides it, which the error's hint
+names (:func:`install_hint`).
 
 A plugin declares its own options as a Pydantic model in the class variable ``Options``
 (``poutine_label/plugins/options.py``); the core converts the user's ``--engine-opt`` and
@@ -21,6 +26,7 @@ them themselves).
 from __future__ import annotations
 
 import os
+import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -42,9 +48,6 @@ from poutine_label.plugins.streaming import ChunkedStream, EngineStream
 READERS_GROUP = "poutine_label.readers"
 ENGINES_GROUP = "poutine_label.engines"
 OWN_DISTRIBUTION = "poutine-label"
-# The first-party distributions: the core and the readers under plugins/ (``POUTINE_LABEL_PLUGINS``
-# limits the others).
-FIRST_PARTY = frozenset({OWN_DISTRIBUTION, "poutine-label-covla", "poutine-label-wod-e2e"})
 
 
 # --------------------------------------------------------------------------------------------- readers
@@ -116,6 +119,9 @@ class Reader(ABC):
     # prompt's variables are ``scenario_kind`` and ``image_kind``, the SFT prompts' ``image_input``
     # (``prompts/*/prompt.toml``); a shipped variant is hashed into caption ids like any other.
     prompt_variants: ClassVar[Mapping[str, Mapping[str, Mapping[str, str]]]] = {}
+    # whether frames may carry rated trajectories (``Frame.preference``: WOD-E2E's val); ``score``
+    # without ``--dataset`` scores on the only installed reader that says so.
+    rated_trajectories: ClassVar[bool] = False
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
@@ -302,7 +308,8 @@ class PluginInfo:
 
     @property
     def builtin(self) -> bool:
-        return self.distribution in FIRST_PARTY
+        """Shipped inside the core distribution itself (``frames-jsonl``, the engines)."""
+        return _normalised(self.distribution) == OWN_DISTRIBUTION
 
     def load(self) -> Any:
         try:
@@ -314,11 +321,42 @@ class PluginInfo:
             ) from exc
 
 
+def _normalised(dist: str) -> str:
+    """A distribution name as PEP 503 compares them (``Poutine_Label.covla`` is ``poutine-label-covla``)."""
+    return re.sub(r"[-_.]+", "-", dist).lower().strip()
+
+
 def _allowed(dist: str) -> bool:
+    """The core itself, and every other distribution unless ``POUTINE_LABEL_PLUGINS`` lists others."""
     allow = os.environ.get("POUTINE_LABEL_PLUGINS")
-    if not allow or dist in FIRST_PARTY:
+    if not allow or _normalised(dist) == OWN_DISTRIBUTION:
         return True
-    return dist in {d.strip() for d in allow.split(",") if d.strip()}
+    return _normalised(dist) in {_normalised(d) for d in allow.split(",") if d.strip()}
+
+
+_EXTRA_MARKER = re.compile(r"""extra\s*==\s*['"]([^'"]+)['"]""")
+
+
+def install_hint(group: str, name: str) -> str | None:
+    """What to install for reader ``name`` that is not installed, from the core's own metadata: the
+    extra named after it (``poutine-label[covla]``) whose one requirement is a reader distribution
+    (``poutine-label-<...>``, the plugins' naming); None for an engine, or when no extra says so (the
+    runtime extras, ``transformers`` or ``ray``, name no reader)."""
+    if group != READERS_GROUP:
+        return None
+    try:
+        requires = metadata.metadata(OWN_DISTRIBUTION).get_all("Requires-Dist") or []
+    except metadata.PackageNotFoundError:
+        return None
+    wanted: list[str] = []
+    for requirement in requires:
+        spec, _, marker = requirement.partition(";")
+        extra = _EXTRA_MARKER.search(marker)
+        if extra and _normalised(extra.group(1)) == _normalised(name):
+            wanted.append(re.split(r"[\s<>=!~\[(@]", spec.strip(), maxsplit=1)[0])
+    if len(wanted) != 1 or not _normalised(wanted[0]).startswith(OWN_DISTRIBUTION + "-"):
+        return None
+    return f"pip install {wanted[0]} (or 'poutine-label[{name}]')"
 
 
 def discover(group: str) -> dict[str, PluginInfo]:
@@ -328,7 +366,7 @@ def discover(group: str) -> dict[str, PluginInfo]:
     for dist in metadata.distributions():
         dist_name = dist.metadata["Name"] or "?"
         # The same distribution can be visible twice on sys.path; the first one is what imports.
-        normalised = dist_name.lower().replace("_", "-")
+        normalised = _normalised(dist_name)
         if normalised in seen or not _allowed(dist_name):
             continue
         seen.add(normalised)
@@ -361,9 +399,11 @@ def plugins(group: str, *, refresh: bool = False) -> dict[str, PluginInfo]:
 def _get(group: str, name: str, base: type, kind: str) -> type:
     available = plugins(group)
     if name not in available:
+        listed = f"available: {', '.join(available) or 'none'} (poutine-label {kind}s list)"
+        install = install_hint(group, name)
         raise PluginError(
-            f"no {kind} named {name!r}",
-            hint=f"available: {', '.join(available) or 'none'} (poutine-label {kind}s list)",
+            f"no {kind} named {name!r}" + (" is installed" if install else ""),
+            hint=f"{install}; {listed}" if install else listed,
         )
     obj = available[name].load()
     if not (isinstance(obj, type) and issubclass(obj, base)):

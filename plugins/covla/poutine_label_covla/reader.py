@@ -39,7 +39,7 @@ decodes to more frames than the states file has fails every image load (the alig
 from __future__ import annotations
 
 import math
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, cast
@@ -85,6 +85,23 @@ from poutine_label_covla.video import (
 DATASET = "covla"
 SPLIT = "train"
 PROMPT_VARIANT = "covla"
+# The paper's CoVLA prompts (Poutine, appendix figures: "changed for CoVLA", "adjusted accordingly for
+# pre-training on CoVLA data"): the phrases the ``default`` variants of prompts/annotation and
+# prompts/sft say otherwise. Shipped with the reader (``Reader.prompt_variants``); the text is
+# hashed into caption ids, so a change here is a new caption id.
+PROMPT_VARIANTS: dict[str, dict[str, dict[str, str]]] = {
+    "annotation": {
+        PROMPT_VARIANT: {
+            "scenario_kind": "left-hand-side driving scenarios",
+            "image_kind": "front-view images",
+        }
+    },
+    "sft": {
+        PROMPT_VARIANT: {
+            "image_input": "3 frames of front-view images collected from the ego-vehicle over the last 1 second"
+        }
+    },
+}
 WINDOW_OFFSETS: tuple[int, ...] = tuple(round(t * FPS) for t in IMAGE_WINDOW_S)  # -20, -10, 0
 
 
@@ -138,6 +155,7 @@ class CovlaReader(Reader):
     native_stride_s: ClassVar[float | None] = 1.0 / FPS
     sft_fraction: ClassVar[float] = 0.1  # the paper: 10 % of CoVLA frames
     Options = CovlaOptions
+    prompt_variants: ClassVar[Mapping[str, Mapping[str, Mapping[str, str]]]] = PROMPT_VARIANTS
     description: ClassVar[str] = "CoVLA full release or Mini as downloaded (videos or PNGs, states, captions)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:

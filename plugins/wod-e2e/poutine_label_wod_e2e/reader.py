@@ -210,6 +210,7 @@ class WodE2EReader(Reader):
         "training",
     )  # the paper captions WOD-E2E (train); val's rated frames are GRPO prompts
     sft_fraction = 0.2  # the paper: 20 % of WOD-E2E frames
+    rated_trajectories = True  # val's frames carry the raters' scored trajectories (score, export grpo)
     Options = WodE2EOptions
     description = "Waymo Open Dataset vision-based E2E driving: TFRecord shards as downloaded (no TensorFlow)"
 
