@@ -11,7 +11,7 @@ runs, other workers' clips) decodes nothing, and memory holds one clip's kept fr
 Annotation frames: every ``stride_s`` (1 s = 20 frames by default), aligned to frame 0, that have
 the whole -3.75 ... +5 s span inside the clip (frames ``t-75 ... t+100``) and trajectories that
 chain over it. Each has three views of the front camera, t = -1.0, -0.5, 0 s (video frames t-20,
-t-10, t), the ``covla`` prompt variant, ``speed_mps = vEgo`` and ``accel_mps2 = aEgo`` of frame t,
+t-10, t), the ``covla`` prompt variant (shipped here: ``PROMPT_VARIANTS``), ``speed_mps = vEgo`` and ``accel_mps2 = aEgo`` of frame t,
 the front camera's calibration from frame t's record, and CoVLA's own caption record (when
 present) in ``extras["covla_caption"]``. Keys are ``covla/train/<scene id>/<frame>``: CoVLA has
 no official split, so every frame is in ``train``.
