@@ -2,7 +2,7 @@
 
 Run as ``python -m bench.bench_validation``. On WOD-E2E frames (24 views each) it measures, in the
 same run on the same frames, the feeder's per-frame work with and without the two checks
-(``columns.validate_frame``, which every ``Frame`` runs on construction, and
+(``frames.validate_frame``, which every ``Frame`` runs on construction, and
 ``columns.validate_job_columns``, which the feeder runs on each prepared job):
 
 * ``frame_checks_us``: microseconds per frame of ``validate_frame``;
@@ -26,8 +26,8 @@ from pathlib import Path
 from poutine_label_wod_e2e import WodE2EReader
 from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
 
-from poutine_label.columns import validate_frame, validate_job_columns
-from poutine_label.frames import Frame
+from poutine_label.columns import validate_job_columns
+from poutine_label.frames import Frame, validate_frame
 from poutine_label.images import ImagePolicy
 from poutine_label.pipeline.jobs import prepare_job
 from poutine_label.plugins import ReaderOptions

@@ -2,8 +2,9 @@
 
 One model, two uses:
 
-* :func:`validate_frame` (called by every :class:`~poutine_label.frames.Frame` on construction,
-  so by every reader) and :func:`validate_job_columns` (called by the feeder once the images are
+* :func:`check_motion` and :func:`validate_frame_values` (called by every
+  :class:`~poutine_label.frames.Frame` on construction, through ``frames.validate_frame``, so by
+  every reader) and :func:`validate_job_columns` (called by the feeder once the images are
   prepared) check a frame *completely* before it reaches an engine: exact types (``1.7``, ``True``
   or ``"7"`` are not a frame index), ranges (a frame index fits the store's int32 column, a
   speed is at most :data:`MAX_SPEED_MPS`), finiteness (no NaN or infinity anywhere), text that is
@@ -14,21 +15,21 @@ One model, two uses:
 
 The limits are physical, generous and documented (README, "Bad input"): a value beyond them is a
 corrupt record, not a fast car.
+
+This is the lowest floor: it imports nothing of the package, so ``frames``, ``images`` and the
+store build on it (the frame key's pattern and the intents are defined here, once).
 """
 
 from __future__ import annotations
 
 import types
 import typing
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, get_args, get_origin
+from collections.abc import Iterable, Mapping
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import pyarrow as pa
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
-
-if TYPE_CHECKING:
-    from poutine_label.frames import Frame
 
 INT32_MAX = 2**31 - 1
 MAX_COORDINATE_M = 1_000.0  # a 5 s future at 200 m/s
@@ -204,38 +205,43 @@ def _number(value: Any) -> Any:
     return value
 
 
-def validate_frame(frame: Frame, pixel_limit: int | None = None) -> None:
-    """Raise :class:`InvalidValue` unless every value of ``frame`` fits the store and the prompt."""
-    from poutine_label.frames import frame_inputs
-    from poutine_label.images import pixel_limit as current_limit
+def check_motion(speed_mps: Any, accel_mps2: Any) -> None:
+    """Raise :class:`InvalidValue` unless the speed and acceleration a reader gave are numbers in range.
 
-    # frame_inputs() converts numbers with float(): first check what the reader actually gave.
+    Checked before anything turns them into floats (``float("7")`` or ``float(True)`` would pass).
+    """
     for name, value, adapter in (
-        ("speed_mps", frame.speed_mps, _SPEED),
-        ("accel_mps2", frame.accel_mps2, _ACCEL),
+        ("speed_mps", speed_mps, _SPEED),
+        ("accel_mps2", accel_mps2, _ACCEL),
     ):
         try:
             adapter.validate_python(_number(value))
         except ValidationError as exc:
             raise InvalidValue(f"values: {name}: {exc.errors()[0]['msg']} (got {value!r})") from None
-    inputs = frame_inputs(frame)
-    key = frame.key
+
+
+def validate_frame_values(
+    inputs: Mapping[str, Any], views: Iterable[Mapping[str, Any]], pixel_limit: int
+) -> None:
+    """Raise :class:`InvalidValue` unless a frame's values fit the store and the prompt.
+
+    ``inputs`` is the frame as plain data (``poutine_label.frames.frame_inputs``); ``views`` are the
+    views' camera, ``t_s``, width and height as the reader gave them; ``pixel_limit`` is the most
+    pixels one view may have (``--max-image-pixels``).
+    """
     _check(
         KeyColumns,
-        {"frame_key": str(key), **{k: inputs[k] for k in KeyColumns.model_fields if k != "frame_key"}},
+        {"frame_key": inputs["key"], **{k: inputs[k] for k in KeyColumns.model_fields if k != "frame_key"}},
         "key",
     )
     _check(FrameValues, {k: inputs[k] for k in FrameValues.model_fields}, "values")
-    limit = current_limit() if pixel_limit is None else pixel_limit
-    for view in frame.views:
-        _check(
-            ViewValues,
-            {"camera": view.camera, "t_s": view.t_s, "width": view.width, "height": view.height},
-            "view",
+    for view in views:
+        _check(ViewValues, view, "view")
+        check_pixels(
+            view["width"], view["height"], pixel_limit, f"view {view['camera']} t={view['t_s']:+.1f} s"
         )
-        check_pixels(view.width, view.height, limit, f"view {view.camera} t={view.t_s:+.1f} s")
-    for name, cal in frame.calibrations.items():
-        _check(CalibrationValues, cal.to_json(), f"calibration {name}")
+    for name, cal in inputs["calibrations"].items():
+        _check(CalibrationValues, cal, f"calibration {name}")
 
 
 def validate_job_columns(key: Mapping[str, Any], inputs: Mapping[str, Any]) -> None:

@@ -27,7 +27,14 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from poutine_label.columns import INT32_MAX, INTENTS, validate_frame
+from poutine_label.columns import (
+    INT32_MAX,
+    INTENTS,
+    KEY_PATTERN,
+    check_motion,
+    validate_frame_values,
+)
+from poutine_label.images import pixel_limit as current_pixel_limit
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -42,7 +49,7 @@ PAST_TIMES_S: tuple[float, ...] = tuple(-(PAST_STEPS - 1 - i) / TRAJECTORY_HZ fo
 FUTURE_TIMES_S: tuple[float, ...] = tuple((i + 1) / TRAJECTORY_HZ for i in range(FUTURE_STEPS))
 IMAGE_WINDOW_S: tuple[float, ...] = (-1.0, -0.5, 0.0)
 
-_KEY_PART = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_KEY_PART = re.compile(KEY_PATTERN)
 
 
 @dataclass(frozen=True, slots=True, order=True)
@@ -245,3 +252,14 @@ def frame_inputs(frame: Frame) -> dict[str, Any]:
         ],
         "calibrations": {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())},
     }
+
+
+def validate_frame(frame: Frame, pixel_limit: int | None = None) -> None:
+    """Raise ``columns.InvalidValue`` unless every value of ``frame`` fits the store and the prompt.
+
+    ``pixel_limit`` defaults to the limit in force (``images.pixel_limit``).
+    """
+    check_motion(frame.speed_mps, frame.accel_mps2)  # before frame_inputs() turns them into floats
+    views = [{"camera": v.camera, "t_s": v.t_s, "width": v.width, "height": v.height} for v in frame.views]
+    limit = current_pixel_limit() if pixel_limit is None else pixel_limit
+    validate_frame_values(frame_inputs(frame), views, limit)

@@ -3,19 +3,59 @@
 Preparation (decoding and resizing images, rendering the chat) can run in a worker process; a job
 is therefore plain, picklable data: the messages with their decoded images, and the columns the
 store needs (key, inputs, template), already computed. The frame and its lazy image sources stay
-in the worker.
+in the worker. ``pipeline.rows`` builds the store's rows from jobs (one way: jobs know no rows).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any
 
 from poutine_label.chat import ChatMessage
-from poutine_label.frames import Frame
+from poutine_label.frames import Frame, xy_list
 from poutine_label.images import ImagePolicy
-from poutine_label.pipeline.rows import input_columns, key_columns
-from poutine_label.prompts import render_annotation_prompt
+from poutine_label.prompts import PreparedPrompt, render_annotation_prompt
+
+
+def key_columns(frame: Frame) -> dict[str, Any]:
+    return {
+        "frame_key": str(frame.key),
+        "dataset": frame.key.dataset,
+        "split": frame.key.split,
+        "scenario_id": frame.key.scenario_id,
+        "frame_index": frame.key.frame_index,
+    }
+
+
+def input_columns(prepared: PreparedPrompt) -> dict[str, Any]:
+    frame = prepared.frame
+    return {
+        "intent": frame.intent,
+        "speed_mps": float(frame.speed_mps),
+        "accel_mps2": None if frame.accel_mps2 is None else float(frame.accel_mps2),
+        "category": frame.category,
+        "past": xy_list(frame.past_xy),
+        "future": xy_list(frame.future_xy),
+        "preference": [{"score": p.score, "trajectory": xy_list(p.trajectory_xy)} for p in frame.preference],
+        "front_camera": frame.front_camera,
+        "images": [
+            {
+                "camera": img.camera,
+                "t_s": img.t_s,
+                "ref": img.ref,
+                "native_width": img.native_size[0],
+                "native_height": img.native_size[1],
+                "width": img.size[0],
+                "height": img.size[1],
+                "tokens": img.tokens,
+            }
+            for img in prepared.images
+        ],
+        "calibrations_json": json.dumps(
+            {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())}, sort_keys=True
+        ),
+    }
 
 
 @dataclass

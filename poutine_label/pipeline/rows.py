@@ -1,4 +1,4 @@
-"""Builders of store rows from frames, prepared prompts, jobs and answers (the schemas are the
+"""Builders of store rows from frames, jobs and answers (the schemas are the
 store's, ``store/tables.py``: the store itself knows rows and tables only).
 
 A failure keeps the answer's raw text as received, but stored: at most ``RAW_TEXT_LIMIT``
@@ -9,19 +9,15 @@ answers that are not valid Unicode."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from poutine_label.answers import Answer
-from poutine_label.frames import Frame, ReaderIssue, xy_list
-from poutine_label.prompts import PreparedPrompt
+from poutine_label.frames import Frame, ReaderIssue
+from poutine_label.pipeline.jobs import Job, key_columns
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
 from poutine_label.untrusted import DETAIL_LIMIT, capped_text, storable_text
-
-if TYPE_CHECKING:
-    from poutine_label.pipeline.jobs import Job
 
 
 @dataclass(frozen=True)
@@ -48,46 +44,6 @@ class Provenance:
             "run_id": self.run_id,
             "created_at": datetime.now(UTC),
         }
-
-
-def key_columns(frame: Frame) -> dict[str, Any]:
-    return {
-        "frame_key": str(frame.key),
-        "dataset": frame.key.dataset,
-        "split": frame.key.split,
-        "scenario_id": frame.key.scenario_id,
-        "frame_index": frame.key.frame_index,
-    }
-
-
-def input_columns(prepared: PreparedPrompt) -> dict[str, Any]:
-    frame = prepared.frame
-    return {
-        "intent": frame.intent,
-        "speed_mps": float(frame.speed_mps),
-        "accel_mps2": None if frame.accel_mps2 is None else float(frame.accel_mps2),
-        "category": frame.category,
-        "past": xy_list(frame.past_xy),
-        "future": xy_list(frame.future_xy),
-        "preference": [{"score": p.score, "trajectory": xy_list(p.trajectory_xy)} for p in frame.preference],
-        "front_camera": frame.front_camera,
-        "images": [
-            {
-                "camera": img.camera,
-                "t_s": img.t_s,
-                "ref": img.ref,
-                "native_width": img.native_size[0],
-                "native_height": img.native_size[1],
-                "width": img.size[0],
-                "height": img.size[1],
-                "tokens": img.tokens,
-            }
-            for img in prepared.images
-        ],
-        "calibrations_json": json.dumps(
-            {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())}, sort_keys=True
-        ),
-    }
 
 
 def usage_columns(job: Job, answer: Answer) -> dict[str, Any]:

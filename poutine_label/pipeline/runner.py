@@ -55,7 +55,7 @@ from typing import Any
 from poutine_label import __version__
 from poutine_label.answers import Answer, RetryPolicy
 from poutine_label.audit.flags import check_rows, prepare_redo
-from poutine_label.errors import ConfigError, DatasetError, EngineError, PoutineError, StoreError
+from poutine_label.errors import DatasetError, EngineError, PoutineError, StoreError
 from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
@@ -80,14 +80,13 @@ from poutine_label.plugins import (
     ReaderOptions,
     SamplingParams,
     get_engine,
-    get_reader,
     open_reader,
 )
 from poutine_label.schemas import answer_token_budget, published_schema, schema_hash
 from poutine_label.store import CaptionStore, StoreWriter
 from poutine_label.store.locks import LockScope, RunLocks, acquire_run_locks, dead_runs, mark_crashed
 
-__all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport", "run"]
+__all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport"]
 
 VERSION_PACKAGES = ("vllm", "transformers", "torch", "xgrammar", "pyarrow", "duckdb")
 
@@ -529,24 +528,3 @@ class RunInterrupted(KeyboardInterrupt):
         super().__init__("interrupted")
         self.report = report
         self.signum = signum
-
-
-def check_plugin_options(config: RunConfig) -> None:
-    """Convert the engine's and the reader's options through their declared models before the
-    run touches the store: a bad option stops it at once, even when every frame is done already
-    (the engine is only built for the first frame to caption)."""
-    get_engine(config.engine).parse_options(config.engine_options)
-    get_reader(config.dataset).parse_options(config.reader_options.extra)
-
-
-def run(config: RunConfig, *, progress: ProgressCallback | None = None) -> RunReport:
-    """Run captioning as configured; see :class:`CaptionRun` (``executor="ray"``:
-    :class:`~poutine_label.pipeline.ray_executor.RayCaptionRun`)."""
-    check_plugin_options(config)
-    if config.executor == "ray":
-        from poutine_label.pipeline.ray_executor import RayCaptionRun
-
-        return RayCaptionRun(config, progress=progress).execute()
-    if config.executor != "local":
-        raise ConfigError(f"--executor must be local or ray, got {config.executor!r}")
-    return CaptionRun(config, progress=progress).execute()

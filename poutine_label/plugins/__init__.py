@@ -29,10 +29,12 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from poutine_label.chat import ChatMessage
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
+from poutine_label.plugins.generation import GenerationRequest as GenerationRequest
+from poutine_label.plugins.generation import GenerationResult as GenerationResult
+from poutine_label.plugins.generation import SamplingParams as SamplingParams
 from poutine_label.plugins.options import NoOptions, PluginOptions, parse_plugin_options
 from poutine_label.plugins.options import OptionError as OptionError
 from poutine_label.plugins.streaming import AsyncEngine as AsyncEngine
@@ -181,52 +183,6 @@ class Reader(ABC):
 
 
 # --------------------------------------------------------------------------------------------- engines
-@dataclass(frozen=True)
-class SamplingParams:
-    temperature: float = 0.0
-    top_p: float = 1.0
-    max_tokens: int = 1024
-    seed: int | None = 0
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "temperature": self.temperature,
-            "top_p": self.top_p,
-            "max_tokens": self.max_tokens,
-            "seed": self.seed,
-        }
-
-
-@dataclass
-class GenerationRequest:
-    request_id: str
-    messages: list[ChatMessage]  # typed parts: poutine_label/chat.py
-    sampling: SamplingParams
-    json_schema: dict[str, Any] | None = None
-
-
-@dataclass
-class GenerationResult:
-    """What an engine returns for one request: raw text and counts. Engines never validate the
-    answer; the core's answer policy (``poutine_label.answers``) trusts none of these fields and
-    checks each (a value of the wrong type or out of range is a failure or left out, never a crash).
-
-    ``error``: nothing was answered (a transport or engine failure): a failed attempt that a later
-    run asks again. ``malformed``: the engine got a response it could not read (a body that is not
-    a completion, a field of the wrong type, a body over the size cap): why, with ``text`` holding
-    the response as received (an answer, kept as a failure with its raw text once retries are spent).
-    """
-
-    request_id: str
-    text: str | None
-    finish_reason: str | None = None
-    prompt_tokens: int | None = None
-    completion_tokens: int | None = None
-    latency_s: float | None = None
-    error: str | None = None  # transport/engine error for this request (retried by the answer policy)
-    malformed: str | None = None  # why the response could not be read (``text``: the raw response)
-
-
 @dataclass
 class EngineConfig:
     """The model and the engine's options as the user gave them (``--engine-opt`` strings or Python

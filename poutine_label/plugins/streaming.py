@@ -27,12 +27,16 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from concurrent.futures import Future
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from poutine_label.errors import EngineError
+from poutine_label.plugins.generation import GenerationRequest, GenerationResult
 
-if TYPE_CHECKING:
-    from poutine_label.plugins import Engine, GenerationRequest, GenerationResult
+
+class ChunkEngine(Protocol):
+    """What :class:`ChunkedStream` needs of an engine (every ``Engine`` is one)."""
+
+    def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]: ...
 
 
 class EngineStream(ABC):
@@ -60,7 +64,7 @@ class EngineStream(ABC):
 class ChunkedStream(EngineStream):
     """The adapter for ``generate(chunk)`` engines: ``chunk`` requests at a time (or fewer on flush)."""
 
-    def __init__(self, engine: Engine, chunk: int) -> None:
+    def __init__(self, engine: ChunkEngine, chunk: int) -> None:
         if chunk < 1:
             raise ValueError(f"the chunk size must be at least 1, got {chunk}")
         self.engine = engine
@@ -197,8 +201,6 @@ class AsyncStream(EngineStream):
         future.add_done_callback(self._futures.discard)
 
     async def _one(self, request: GenerationRequest) -> None:
-        from poutine_label.plugins import GenerationResult
-
         t0 = time.monotonic()
         try:
             result: GenerationResult | BaseException = await self.engine.agenerate(request)

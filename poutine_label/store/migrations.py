@@ -3,25 +3,34 @@
 ``MIGRATIONS[n]`` upgrades a store from format version ``n`` to ``n + 1``; each is applied and
 then recorded in the format file (``migrations`` list) before the next one runs, so an interrupted
 upgrade resumes where it stopped. Format version 1 is the first; nothing to migrate yet.
+
+A migration gets the opened store as :class:`MigratingStore` (its folder and format file), not
+the ``CaptionStore`` class: the store's package imports this module, never the other way round.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import Any, Protocol
 
 from poutine_label.errors import StoreError
 from poutine_label.store.layout import FORMAT_VERSION
 from poutine_label.store.meta import write_meta
 
-if TYPE_CHECKING:
-    from poutine_label.store import CaptionStore
 
-MIGRATIONS: dict[int, tuple[str, Callable[[CaptionStore], None]]] = {}
+class MigratingStore(Protocol):
+    """What a migration sees of the store it upgrades (``CaptionStore`` is one)."""
+
+    root: Path
+    meta: dict[str, Any]
 
 
-def migrate(store: CaptionStore, from_version: int) -> None:
+MIGRATIONS: dict[int, tuple[str, Callable[[MigratingStore], None]]] = {}
+
+
+def migrate(store: MigratingStore, from_version: int) -> None:
     version = from_version
     while version < FORMAT_VERSION:
         if version not in MIGRATIONS:

@@ -38,6 +38,11 @@ CAMERA_NAMES: dict[int, str] = {
     7: "REAR",
     8: "REAR_RIGHT",
 }
+# The eight cameras in the order the reader and the synthetic writer list them (reader and writer
+# both take them from here: the format, not either side, owns them).
+CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT", "REAR_LEFT", "REAR", "REAR_RIGHT")
+# The image window: (time in s, frame index offset at 10 Hz) of each image a frame carries.
+WINDOW: tuple[tuple[float, int], ...] = ((-1.0, -10), (-0.5, -5), (0.0, 0))  # (t_s, frame index offset)
 CAMERA_VALUES: dict[str, int] = {name: value for value, name in CAMERA_NAMES.items()}
 INTENT_NAMES: dict[int, str] = {0: "UNKNOWN", 1: "GO_STRAIGHT", 2: "GO_LEFT", 3: "GO_RIGHT"}
 

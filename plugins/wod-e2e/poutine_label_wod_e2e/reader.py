@@ -73,15 +73,13 @@ from poutine_label_wod_e2e.index import (
     discover_shards,
     load_index,
 )
-from poutine_label_wod_e2e.proto import INTENT_NAMES
+from poutine_label_wod_e2e.proto import CAMERAS, INTENT_NAMES, WINDOW
 from poutine_label_wod_e2e.records import ParsedRecord, parse_record, split_context_name
 from poutine_label_wod_e2e.tfrecord import RecordError, read_record
 
 DATASET = "wod_e2e"
 FRAME_HZ = 10
-CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT", "REAR_LEFT", "REAR", "REAR_RIGHT")
 FRONT_CAMERA = "FRONT"
-WINDOW: tuple[tuple[float, int], ...] = ((-1.0, -10), (-0.5, -5), (0.0, 0))  # (t_s, frame index offset)
 # What a trainer sees (the paper: "only the three front-facing camera images from the current frame").
 TRAINING_CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT")
 TRAINING_WINDOW: tuple[tuple[float, int], ...] = ((0.0, 0),)

@@ -39,7 +39,7 @@ from poutine_label.frames import FUTURE_TIMES_S, IMAGE_WINDOW_S, PAST_TIMES_S
 from poutine_label.synthetic.motion import SCENARIO_PROFILES, GlobalPath
 from poutine_label.synthetic.scene import render_scene, stamp_number
 from poutine_label_wod_e2e import proto
-from poutine_label_wod_e2e.reader import CAMERAS, WINDOW
+from poutine_label_wod_e2e.proto import CAMERAS, WINDOW
 from poutine_label_wod_e2e.tfrecord import encode_record
 
 SHARD_PREFIXES = {
