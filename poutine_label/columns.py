@@ -38,8 +38,11 @@ MAX_ACCEL_MPS2 = 100.0
 MAX_WINDOW_S = 60.0  # image times relative to the frame
 MAX_SIDE_PX = 65_535
 MAX_TEXT_CHARS = 10_000
+# A frame key's dataset, split and scenario id (``frames.FrameKey`` checks both on construction).
 KEY_PATTERN = r"^[A-Za-z0-9_.\-]+$"
-INTENTS = ("UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT")
+MAX_KEY_PART_CHARS = 200
+IntentName = Literal["UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT"]
+INTENTS: tuple[str, ...] = get_args(IntentName)
 
 
 class Arrow:
@@ -61,7 +64,9 @@ Text = Annotated[
     str, Field(strict=True, max_length=MAX_TEXT_CHARS), AfterValidator(_unicode), Arrow(pa.string())
 ]
 LongText = Annotated[str, Field(strict=True), AfterValidator(_unicode), Arrow(pa.string())]
-KeyPart = Annotated[str, Field(strict=True, pattern=KEY_PATTERN, max_length=200), Arrow(pa.string())]
+KeyPart = Annotated[
+    str, Field(strict=True, pattern=KEY_PATTERN, max_length=MAX_KEY_PART_CHARS), Arrow(pa.string())
+]
 Index = Annotated[int, Field(strict=True, ge=0, le=INT32_MAX), Arrow(pa.int32())]
 Pixels = Annotated[int, Field(strict=True, ge=1, le=MAX_SIDE_PX), Arrow(pa.int32())]
 Count = Annotated[int, Field(strict=True, ge=0, le=INT32_MAX), Arrow(pa.int32())]
@@ -83,7 +88,7 @@ Number = Annotated[float, Field(strict=True, allow_inf_nan=False), Arrow(pa.floa
 # An [x, y] point: Arrow's fixed-size list of two float64.
 Point = Annotated[tuple[Metres, Metres], Arrow(pa.list_(pa.float64(), 2))]
 Trajectory = Annotated[list[Point], Field(min_length=1, max_length=1_000)]
-Intent = Annotated[Literal["UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT"], Arrow(pa.string())]
+Intent = Annotated[IntentName, Arrow(pa.string())]
 
 
 class _Strict(BaseModel):

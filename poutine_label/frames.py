@@ -31,6 +31,7 @@ from poutine_label.columns import (
     INT32_MAX,
     INTENTS,
     KEY_PATTERN,
+    MAX_KEY_PART_CHARS,
     check_motion,
     validate_frame_values,
 )
@@ -64,8 +65,11 @@ class FrameKey:
     def __post_init__(self) -> None:
         for name in ("dataset", "split", "scenario_id"):
             value = getattr(self, name)
-            if not isinstance(value, str) or not _KEY_PART.match(value):
-                raise ValueError(f"FrameKey.{name} must match [A-Za-z0-9_.-]+, got {value!r}")
+            if not isinstance(value, str) or not _KEY_PART.match(value) or len(value) > MAX_KEY_PART_CHARS:
+                raise ValueError(
+                    f"FrameKey.{name} must match [A-Za-z0-9_.-]+ (at most {MAX_KEY_PART_CHARS} characters),"
+                    f" got {repr(value)[:100]}"
+                )
         index = self.frame_index
         if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index <= INT32_MAX:
             raise ValueError(f"FrameKey.frame_index must be an int in [0, {INT32_MAX}], got {index!r}")

@@ -15,6 +15,7 @@ import shutil
 import struct
 import zlib
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 import pytest
@@ -23,8 +24,8 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from poutine_label.cli.main import app
-from poutine_label.columns import InvalidValue, KeyColumns, validate_job_columns
-from poutine_label.frames import ReaderIssue
+from poutine_label.columns import MAX_KEY_PART_CHARS, InvalidValue, KeyColumns, validate_job_columns
+from poutine_label.frames import FrameKey, ReaderIssue
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, set_pixel_limit
 from poutine_label.pipeline import RunConfig, run
 from poutine_label.plugins import ReaderOptions, open_reader
@@ -227,6 +228,24 @@ def test_datasets_dump_names_a_bomb(dataset, runner):
     result = runner.invoke(app, ["datasets", "dump", "frames-jsonl", "--root", str(dataset)])
     assert result.exit_code == 0, result.output
     assert f"line {line}" in result.output and "pixel limit" in result.output
+
+
+def test_a_frame_key_takes_what_the_store_key_columns_take():
+    """``FrameKey`` and the store's key columns share one pattern and one length limit (columns.py)."""
+    longest = "x" * MAX_KEY_PART_CHARS
+    key = FrameKey("demo", "train", longest, 0)
+    KeyColumns.model_validate(
+        {"frame_key": str(key), "dataset": "demo", "split": "train", "scenario_id": longest, "frame_index": 0}
+    )
+    bad_parts: list[Any] = [longest + "x", "a/b", "", 3]
+    for bad in bad_parts:
+        with pytest.raises(ValueError, match=r"FrameKey\.scenario_id must match"):
+            FrameKey("demo", "train", bad, 0)
+        with pytest.raises(InvalidValue, match=r"^key: scenario_id"):
+            validate_job_columns(
+                {"frame_key": "k", "dataset": "demo", "split": "train", "scenario_id": bad, "frame_index": 0},
+                {},
+            )
 
 
 def test_the_store_schema_is_derived_from_the_validation_model():
