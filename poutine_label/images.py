@@ -29,6 +29,8 @@ from typing import Literal
 
 from PIL import Image
 
+from poutine_label.columns import InvalidValue, check_pixels
+
 try:  # libjpeg-turbo scaled decoding; Pillow's draft mode is the fallback
     import simplejpeg
 except ImportError:  # pragma: no cover - simplejpeg is a declared dependency
@@ -68,8 +70,6 @@ def open_image(data: bytes | Path) -> Image.Image:
     Pillow's ``DecompressionBombError`` (raised past twice its limit) becomes ``InvalidValue`` too,
     so a caller catches one ``ValueError`` for every image that must not be decoded.
     """
-    from poutine_label.columns import InvalidValue, check_pixels
-
     try:
         with warnings.catch_warnings():  # past the limit is refused below; Pillow's warning adds nothing
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)

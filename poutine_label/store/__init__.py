@@ -69,6 +69,7 @@ from poutine_label.store.meta import (
     rebuild_meta,
     write_meta,
 )
+from poutine_label.store.migrations import migrate
 from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
@@ -199,8 +200,6 @@ class CaptionStore:
             )
         store = cls(root, meta)
         if version < FORMAT_VERSION:
-            from poutine_label.store.migrations import migrate
-
             migrate(store, version)
         ensure_store_id(root, store.meta)
         return store
