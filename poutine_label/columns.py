@@ -13,7 +13,7 @@ One model, two uses:
   same models (:func:`arrow_fields`), so a value that passed validation converts to its column:
   nothing can fail later at a flush, after the GPU time was spent.
 
-The limits are physical, generous and documented (README, "Bad input"): a value beyond them is a
+The limits are physical, generous and documented (docs/datasets.md, "Bad input"): a value beyond them is a
 corrupt record, not a fast car.
 
 This is the lowest floor: it imports nothing of the package, so ``frames``, ``images`` and the

@@ -22,7 +22,7 @@ Measurements (ego frame at t = 0, +x forward, +y left; future at 4 Hz, t = 0.25 
   backwards and the end point is more than ``REVERSE_M`` behind the start (a U-turn that ends
   behind the start is not reversing).
 
-Rules and thresholds (the README's table is this list):
+Rules and thresholds (the table in docs/audit.md, "Rules", is this list):
 
 =================  ========  ====================================================================
 rule               severity  flags when
