@@ -197,10 +197,14 @@ def test_a_new_reader_stores_captions_with_the_core_alone_and_the_placeholder_en
         1,
     )
     con = CaptionStore.open(store).connect()
-    rows = con.sql("SELECT frame_key, explanation, answer_json FROM captions ORDER BY frame_key").fetchall()
-    assert [key for key, _, _ in rows] == [f"my_fleet/train/drive-1/{i}" for i in range(3)]
-    for _, explanation, answer in rows:
+    query = (
+        "SELECT frame_key, explanation, answer_json, model, model_revision FROM captions ORDER BY frame_key"
+    )
+    rows = con.sql(query).fetchall()
+    assert [row[0] for row in rows] == [f"my_fleet/train/drive-1/{i}" for i in range(3)]
+    for _, explanation, answer, model, revision in rows:
         assert explanation == PLACEHOLDER_EXPLANATION and validate_answer(answer).ok
+        assert (model, revision) == ("placeholder", "placeholder")  # the caption names what answered
     con.close()
     again = run()  # a second run finds every frame captioned and adds nothing
     assert (again["status"], again["captions"], again["already_done"]) == ("completed", 0, 3)
