@@ -37,7 +37,7 @@ from poutine_label.plugins.options import (
     type_label,
 )
 
-BUILTIN_ENGINES = ("openai", "transformers", "vllm")
+BUILTIN_ENGINES = ("openai", "placeholder", "transformers", "vllm")
 
 
 class Sample(PluginOptions):
