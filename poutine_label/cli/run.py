@@ -57,7 +57,11 @@ def run_command(
         str, typer.Option("--engine", "-e", help="engine name (poutine-label engines list)")
     ] = "transformers",
     model_revision: Annotated[
-        str | None, typer.Option("--model-revision", help="hub revision to pin")
+        str | None,
+        typer.Option(
+            "--model-revision",
+            help="hub revision the engine loads and the caption ids name (fills the engine's revision option)",
+        ),
     ] = None,
     split: Annotated[
         str | None,

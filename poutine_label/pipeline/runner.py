@@ -46,7 +46,7 @@ import socket
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -55,7 +55,7 @@ from typing import Any
 from poutine_label import __version__
 from poutine_label.answers import Answer, RetryPolicy
 from poutine_label.audit.flags import check_rows, prepare_redo
-from poutine_label.errors import DatasetError, EngineError, PoutineError, StoreError
+from poutine_label.errors import ConfigError, DatasetError, EngineError, PoutineError, StoreError
 from poutine_label.hashing import content_hash
 from poutine_label.identity import model_identity
 from poutine_label.images import ImagePolicy
@@ -86,7 +86,7 @@ from poutine_label.schemas import answer_token_budget, published_schema, schema_
 from poutine_label.store import CaptionStore, StoreWriter
 from poutine_label.store.locks import LockScope, RunLocks, acquire_run_locks, dead_runs, mark_crashed
 
-__all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport"]
+__all__ = ["NO_FUTURE_REASON", "CaptionRun", "RunConfig", "RunReport", "resolve_revision"]
 
 VERSION_PACKAGES = ("vllm", "transformers", "torch", "xgrammar", "pyarrow", "duckdb")
 
@@ -169,6 +169,47 @@ class RunConfig:
         }
 
 
+def _given(value: Any) -> str | None:
+    text = str(value).strip() if value is not None else ""
+    return text or None
+
+
+def resolve_revision(config: RunConfig, engine: Engine | None = None) -> RunConfig:
+    """``config`` with one model revision, the one the engine loads and the caption identity names.
+
+    ``--model-revision X`` fills the engine's ``revision`` option (what vllm and transformers load;
+    for openai, what the servers are said to serve, unverified); ``--engine-opt revision=Y`` alone
+    becomes the run's ``model_revision``. X and Y both, and different, is a ConfigError naming both;
+    so is ``--model-revision`` for an engine without a ``revision`` option, which could not load it. With
+    ``engine`` (an instance given to the run), the revision it was built with counts as Y.
+    Idempotent; raised before the run touches the store (``CaptionRun.__init__``).
+    """
+    asked = _given(config.model_revision)
+    option = _given(config.engine_options.get("revision"))
+    if engine is not None:
+        option = _given(getattr(getattr(engine, "options", None), "revision", None)) or option
+    if asked is None and option is None:
+        return config
+    if asked is not None and option is not None and asked != option:
+        raise ConfigError(
+            f"--model-revision {asked} and --engine-opt revision={option} name different revisions",
+            hint="give the revision once, with --model-revision",
+        )
+    revision = asked or option
+    options_model = type(engine).Options if engine is not None else get_engine(config.engine).Options
+    if "revision" not in options_model.model_fields:
+        if asked is None:  # --engine-opt revision= alone: the engine's options name the unknown option
+            return config
+        raise ConfigError(
+            f"--model-revision {revision}: engine {config.engine!r} cannot load a chosen revision "
+            "(it has no 'revision' option)",
+            hint="drop --model-revision, or use an engine that loads revisions (vllm, transformers)",
+        )
+    return replace(
+        config, model_revision=revision, engine_options={**config.engine_options, "revision": revision}
+    )
+
+
 @dataclass
 class RunReport:
     run_id: str
@@ -227,6 +268,7 @@ class CaptionRun:
     ):
         """``engine``: an engine instance to use instead of loading ``config.engine`` (benchmarks,
         tests); the run still closes it at the end."""
+        config = resolve_revision(config, engine)
         self.config = config
         self.run_id = run_id or new_run_id(config.shard)
         self.progress = progress

@@ -45,7 +45,9 @@ Options (:class:`OpenAIOptions`, converted by the core): ``endpoints`` (base URL
 ``/v1``; ``run --endpoint URL`` adds one), ``concurrency`` slots per endpoint (8), ``timeout_s``
 (600), ``max_retries`` (4), ``backoff_s`` (1.0: a slot's rest after a failed try, doubled per
 consecutive failure, capped at 30 s), ``api_key_env``, ``served_model`` (default: ``--model``),
-``structured`` (true), ``image_format`` (``jpeg`` or ``png``), ``max_response_bytes`` (4 MiB).
+``revision`` (the revision the servers were started with, ``vllm serve --revision``; ``run
+--model-revision`` fills it; named in the caption identity and recorded as unverified, since the API
+does not report it), ``structured`` (true), ``image_format`` (``jpeg`` or ``png``), ``max_response_bytes`` (4 MiB).
 
 ``timeout_s`` is the deadline for one request (one try), from connect to the last byte of the
 answer: httpx's own timeouts restart with every read, so a server that trickles its answer a byte
@@ -110,6 +112,11 @@ class OpenAIOptions(PluginOptions):
         "OPENAI_API_KEY", description="environment variable holding the API key (unset: no key)"
     )
     served_model: str | None = Field(None, description="the model name the server knows (default: --model)")
+    revision: str | None = Field(
+        None,
+        description="the revision the servers were started with (vllm serve --revision; run "
+        "--model-revision fills it): recorded, not verified (the API does not report it)",
+    )
     structured: bool = Field(True, description="ask for the JSON schema as response_format")
     image_format: Annotated[Literal["jpeg", "png"], BeforeValidator(lower)] = Field(
         "jpeg", description="how images travel (base64 data URIs)"
@@ -533,8 +540,14 @@ class OpenAIEngine(AsyncEngine, Engine):
 
     # ------------------------------------------------------------------ provenance
     def info(self) -> dict[str, Any]:
+        """The revision, when one is given, is the one the servers are said to serve: the API does
+        not report it, so the record says it is unverified."""
+        revision = (
+            {"revision": self.options.revision, "revision_verified": False} if self.options.revision else {}
+        )
         return {
             "model": self.served_model,
+            **revision,
             "endpoints": [redact(e) for e in self.options.endpoints],
             "concurrency_per_endpoint": self.options.concurrency,
             "versions": {"httpx": package_version("httpx")},
