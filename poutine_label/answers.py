@@ -56,7 +56,6 @@ from poutine_label.untrusted import UntrustedJSON, bounded_repr, strict_json, ty
 MAX_FINISH_REASON_CHARS = 64
 
 
-# Control characters have no place in a caption's prose (tab and newline aside).
 @dataclass(frozen=True)
 class RetryPolicy:
     max_attempts: int = 3

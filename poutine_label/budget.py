@@ -34,18 +34,7 @@ def load_tokenizer(model: str) -> Any:
 
 
 def prompt_tokens(prepared: PreparedPrompt, tokenizer: Any | None = None) -> dict[str, Any]:
-    images = [
-        {
-            "camera": i.camera,
-            "t_s": i.t_s,
-            "native_width": i.native_size[0],
-            "native_height": i.native_size[1],
-            "width": i.size[0],
-            "height": i.size[1],
-            "tokens": i.tokens,
-        }
-        for i in prepared.images
-    ]
+    images = [{k: v for k, v in i.columns().items() if k != "ref"} for i in prepared.images]
     image_tokens = prepared.image_tokens
     out: dict[str, Any] = {
         "images": images,

@@ -198,6 +198,19 @@ class PreparedImage:
     size: tuple[int, int]
     tokens: int
 
+    def columns(self) -> dict[str, Any]:
+        """The image as the store's ``images`` column holds it (and ``prompt`` prints it)."""
+        return {
+            "camera": self.camera,
+            "t_s": self.t_s,
+            "ref": self.ref,
+            "native_width": self.native_size[0],
+            "native_height": self.native_size[1],
+            "width": self.size[0],
+            "height": self.size[1],
+            "tokens": self.tokens,
+        }
+
 
 @dataclass
 class PreparedPrompt:

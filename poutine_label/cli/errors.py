@@ -26,7 +26,6 @@ Exit codes (documented in the README):
 
 from __future__ import annotations
 
-import errno
 import os
 import sys
 import traceback
@@ -41,6 +40,7 @@ from poutine_label.errors import (
     PoutineError,
     StoreError,
 )
+from poutine_label.store.diskio import DISK_FULL_ERRNOS
 from poutine_label.store.integrity import is_read_error
 
 EXIT_OK = 0
@@ -63,7 +63,6 @@ STORE_READ_HINT = (
     "run `poutine-label store check --deep --store DIR`, then `--repair` to quarantine what is bad"
 )
 
-DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 DISK_FULL_HINT = (
     "free space on that disk (or raise the quota) and re-run the same command: "
     "a run resumes from what it stored, an export writes its files again"

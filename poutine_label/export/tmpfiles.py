@@ -22,12 +22,15 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from poutine_label.store.diskio import DISK_FULL_ERRNOS
+from poutine_label.store.locks import pid_alive
+
 TMP_SUFFIX = ".tmp"
 IMAGES_DIR = "images"
 # the host in a file name: letters, digits and dashes only, so the name parses back
 HOST = re.sub(r"[^A-Za-z0-9-]+", "-", socket.gethostname()).strip("-") or "host"
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<host>[A-Za-z0-9-]+)\.(?P<pid>[0-9]+)\.tmp$")
-OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS})
+OUTPUT_ERRNOS = DISK_FULL_ERRNOS | {errno.EROFS}
 
 
 def is_output_error(exc: BaseException) -> bool:
@@ -64,18 +67,6 @@ def write_atomic(path: Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
-def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # EPERM: alive, another user's
-        return True
-    return True
-
-
 def stale_temporaries(out_dir: Path) -> list[Path]:
     """The temporaries in ``out_dir`` and its ``images/*/`` folders left by dead processes of this host."""
     out_dir = Path(out_dir)
@@ -92,7 +83,7 @@ def stale_temporaries(out_dir: Path) -> list[Path]:
                     found
                     and found["host"] == HOST
                     and entry.is_file(follow_symlinks=False)
-                    and not _alive(int(found["pid"]))
+                    and not pid_alive(int(found["pid"]))
                 ):
                     stale.append(Path(entry.path))
     return sorted(stale)

@@ -39,19 +39,7 @@ def input_columns(prepared: PreparedPrompt) -> dict[str, Any]:
         "future": xy_list(frame.future_xy),
         "preference": [{"score": p.score, "trajectory": xy_list(p.trajectory_xy)} for p in frame.preference],
         "front_camera": frame.front_camera,
-        "images": [
-            {
-                "camera": img.camera,
-                "t_s": img.t_s,
-                "ref": img.ref,
-                "native_width": img.native_size[0],
-                "native_height": img.native_size[1],
-                "width": img.size[0],
-                "height": img.size[1],
-                "tokens": img.tokens,
-            }
-            for img in prepared.images
-        ],
+        "images": [img.columns() for img in prepared.images],
         "calibrations_json": json.dumps(
             {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())}, sort_keys=True
         ),

@@ -48,6 +48,7 @@ from poutine_label.store.integrity import (
     read_run_records,
     remove_temporaries,
 )
+from poutine_label.store.journal import hidden_parts
 from poutine_label.store.layout import (
     FORMAT_FILE,
     FORMAT_NAME,
@@ -268,11 +269,16 @@ class CaptionStore:
         """Every part file of a table, good or bad (readers use :meth:`good_parts`)."""
         return part_files(self.root, table)
 
-    def good_parts(self, table: str) -> list[Path]:
+    def good_parts(
+        self, table: str, *, known_runs: set[str] | None = None, hidden: dict[Path, str] | None = None
+    ) -> list[Path]:
         """The table's parts readers use; a StoreError naming the first part whose schema is not the
         table's. Foreign and linked parts, and the side of a pending compaction that is not the
-        truth, are left out: listed in :attr:`left_out` and warned about (:class:`StoreWarning`)."""
-        listing = part_listing(self.root, table, self.store_id, known_run_ids(self.root))
+        truth, are left out: listed in :attr:`left_out` and warned about (:class:`StoreWarning`).
+        ``known_runs`` and ``hidden`` (the run ids with a record, the parts a pending compaction
+        hides) are read here when not given (``connect`` reads them once for every table)."""
+        runs = known_run_ids(self.root) if known_runs is None else known_runs
+        listing = part_listing(self.root, table, self.store_id, runs, hidden)
         self._note_left_out(table, listing.left_out)
         return listing.parts
 
@@ -336,10 +342,11 @@ class CaptionStore:
         """An in-memory DuckDB connection with the store's views."""
         con = duckdb.connect(":memory:")
         parts: dict[str, list[Path]] = {}  # failures feeds two views: its parts are listed once
+        known_runs, hidden = known_run_ids(self.root), hidden_parts(self.root)  # once for all views
         for view, sql in _VIEW_SQL.items():
             table = _SOURCE_TABLE[view]
             if table not in parts:
-                parts[table] = self.good_parts(table)
+                parts[table] = self.good_parts(table, known_runs=known_runs, hidden=hidden)
             files = parts[table]
             if files:
                 src = f"read_parquet({_sql_list(files)}, union_by_name = true)"

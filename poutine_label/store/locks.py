@@ -219,7 +219,8 @@ def acquire_run_locks(
 
 
 # ---------------------------------------------------------------------- dead runs
-def _pid_alive(pid: Any) -> bool:
+def pid_alive(pid: Any) -> bool:
+    """Whether a process of this host with that id lives (another user's counts as alive)."""
     if not isinstance(pid, int) or pid <= 0:
         return False
     try:
@@ -256,7 +257,7 @@ def _is_dead(root: Path, record: dict[str, Any], this_host: str) -> bool:
     known = [v for v in verdicts if v is not None]
     if known:
         return not any(known)
-    return record.get("host") == this_host and not _pid_alive(record.get("pid"))
+    return record.get("host") == this_host and not pid_alive(record.get("pid"))
 
 
 def dead_runs(root: str | os.PathLike[str], *, host: str | None = None) -> list[str]:
