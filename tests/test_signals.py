@@ -85,15 +85,32 @@ def args(store: Path, dataset, engine: str, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_run_left_behind():
+    """A test that fails before :func:`finish` still leaves no run (nor its worker) running."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=30)
+
+
 def start(cmd: list[str], site: Path) -> subprocess.Popen:
     env = {
         **os.environ,
         "NO_COLOR": "1",
         "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
     }
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
+    _STARTED.append(proc)
+    return proc
 
 
 def wait_for(condition, what: str, timeout_s: float = 120.0):
