@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,126 @@ def _built(stats: WalkStats, frame: Frame, build: Callable[..., Sample], *args: 
         return None
 
 
+@dataclass
+class _SftWalk:
+    """One SFT export's walk over the pool, scenario by scenario: what each selected and wrote."""
+
+    captions: CaptionIndex
+    builder: SampleBuilder
+    lengths: LengthMeter
+    writer: FormatWriter
+    stats: WalkStats
+    fraction: float
+    share: float
+    seed: int
+    counts: Counter[str] = field(default_factory=Counter)
+    pool_keys_captioned: set[str] = field(default_factory=set)
+    datasets: set[str] = field(default_factory=set)
+
+    def _usable(self, eligible: list[Frame]) -> dict[str, Any]:
+        """The captions of ``eligible`` frames that still describe their frame's future, by key."""
+        usable: dict[str, Any] = {}
+        for f in eligible:
+            self.datasets.add(f.key.dataset)
+            caption = self.captions.get(str(f.key))
+            if caption is None:
+                continue
+            self.pool_keys_captioned.add(str(f.key))
+            if matches_future(caption, f.future_xy):
+                usable[str(f.key)] = caption
+            else:
+                self.counts["captions_stale"] += 1
+        return usable
+
+    def scenario(self, scenario: str, frames: list[Frame]) -> None:
+        """Select ``scenario``'s samples and write them."""
+        counts = self.counts
+        counts["scenarios"] += 1
+        eligible = [f for f in frames if f.future_xy is not None]
+        counts["no_future"] += len(frames) - len(eligible)
+        usable = self._usable(eligible)
+        counts["eligible"] += len(eligible)
+        counts["captioned"] += len(usable)
+        selection = select_scenario(
+            scenario, eligible, usable, fraction=self.fraction, caption_share=self.share, seed=self.seed
+        )
+        counts["captions_short"] += selection.captions_short
+        counts["scenarios_short"] += 1 if selection.captions_short else 0
+        counts["trajectory_at_captioned"] += selection.trajectory_at_captioned
+        for choice in selection:
+            if choice.use_caption:
+                sample = _built(self.stats, choice.frame, self.builder.cot, usable[str(choice.frame.key)])
+            else:
+                sample = _built(self.stats, choice.frame, self.builder.trajectory)
+            if sample is None:
+                continue
+            validate_sample(sample)
+            self.lengths.add(sample)
+            self.writer.add(sample)
+            counts[sample.kind] += 1
+
+    def per_dataset(self, pool_stride: float, chosen_splits: list[str]) -> dict[str, Any]:
+        """The summary's entry of the dataset: its pool, what was selected and the captions' use."""
+        counts = self.counts
+        selected = counts["cot"] + counts["trajectory"]
+        return {
+            "pool_frames": counts["eligible"],
+            "pool_stride_s": pool_stride,
+            "selected": selected,
+            "fraction": self.fraction,
+            "fraction_reached": round(selected / counts["eligible"], 6) if counts["eligible"] else 0.0,
+            "cot": counts["cot"],
+            "captions_used": counts["cot"],
+            "captions_available": counts["captioned"],
+            "captions_short": counts["captions_short"],
+            "scenarios_short": counts["scenarios_short"],
+            "captions_outside_pool": self.captions.count_outside(
+                self.datasets, chosen_splits, self.pool_keys_captioned
+            ),
+            "trajectory": counts["trajectory"],
+            "trajectory_at_captioned": counts["trajectory_at_captioned"],
+        }
+
+    def summary(
+        self,
+        files: list[str],
+        spec: DatasetSpec,
+        chosen_splits: list[str],
+        pool_stride: float,
+        stale: list[str],
+        has_store: bool,
+    ) -> dict[str, Any]:
+        """The export summary's body (between its name and its settings), once the walk is over."""
+        per_dataset = self.per_dataset(pool_stride, chosen_splits)
+        counts = self.counts
+        selected = per_dataset["selected"]
+        return {
+            "files": files,
+            "dataset": spec.dataset,
+            "root": str(spec.root),
+            "splits": chosen_splits,
+            "samples": selected,
+            "cot": counts["cot"],
+            "trajectory": counts["trajectory"],
+            "caption_share": round(counts["cot"] / selected, 6) if selected else 0.0,
+            "datasets": {spec.dataset: per_dataset},
+            "scenarios": counts["scenarios"],
+            "frames": self.stats.frames,
+            "frames_with_future": counts["eligible"],
+            "frames_without_future": counts["no_future"],
+            "frames_captioned": counts["captioned"],
+            "captions_stale": counts["captions_stale"],
+            "caption_source": self.captions.source,
+            "captions_superseded": self.captions.duplicates,
+            "images": len(self.builder.images.paths),
+            "reader_issues": self.stats.reader_issues,
+            "issues": self.stats.issues,  # the first 20, each naming its file and record
+            "stale_temporaries_removed": stale,
+            "lengths": self.lengths.to_json(),
+            "warnings": _sft_warnings(per_dataset, self.share, has_store),
+        }
+
+
 def export_sft(
     out_dir: Path,
     spec: DatasetSpec,
@@ -161,97 +281,33 @@ def export_sft(
     share = caption_share if store is not None else 0.0
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
-    lengths = LengthMeter.for_images(builder.images, tokenizer)
     stats = WalkStats()
-    counts: Counter[str] = Counter()
-    pool_keys_captioned: set[str] = set()
-    datasets: set[str] = set()
     writer = writer_cls(out_dir, name, "sft")
+    walk = _SftWalk(
+        captions,
+        builder,
+        LengthMeter.for_images(builder.images, tokenizer),
+        writer,
+        stats,
+        fraction,
+        share,
+        seed,
+    )
     try:
         for scenario, frames in scenario_groups(reader, chosen_splits, stats):
-            counts["scenarios"] += 1
-            eligible = [f for f in frames if f.future_xy is not None]
-            counts["no_future"] += len(frames) - len(eligible)
-            usable: dict[str, Any] = {}
-            for f in eligible:
-                datasets.add(f.key.dataset)
-                caption = captions.get(str(f.key))
-                if caption is None:
-                    continue
-                pool_keys_captioned.add(str(f.key))
-                if matches_future(caption, f.future_xy):
-                    usable[str(f.key)] = caption
-                else:
-                    counts["captions_stale"] += 1
-            counts["eligible"] += len(eligible)
-            counts["captioned"] += len(usable)
-            selection = select_scenario(
-                scenario, eligible, usable, fraction=fraction, caption_share=share, seed=seed
-            )
-            counts["captions_short"] += selection.captions_short
-            counts["scenarios_short"] += 1 if selection.captions_short else 0
-            counts["trajectory_at_captioned"] += selection.trajectory_at_captioned
-            for choice in selection:
-                key = str(choice.frame.key)
-                if choice.use_caption:
-                    sample = _built(stats, choice.frame, builder.cot, usable[key])
-                else:
-                    sample = _built(stats, choice.frame, builder.trajectory)
-                if sample is None:
-                    continue
-                validate_sample(sample)
-                lengths.add(sample)
-                writer.add(sample)
-                counts[sample.kind] += 1
+            walk.scenario(scenario, frames)
     except BaseException:
         writer.abort()
         raise
     path = writer.close()
     extras = _extra_files(writer_cls, out_dir, "sft", [writer], set())
-    selected = counts["cot"] + counts["trajectory"]
-    outside = captions.count_outside(datasets, chosen_splits, pool_keys_captioned)
-    per_dataset = {
-        "pool_frames": counts["eligible"],
-        "pool_stride_s": pool_stride,
-        "selected": selected,
-        "fraction": fraction,
-        "fraction_reached": round(selected / counts["eligible"], 6) if counts["eligible"] else 0.0,
-        "cot": counts["cot"],
-        "captions_used": counts["cot"],
-        "captions_available": counts["captioned"],
-        "captions_short": counts["captions_short"],
-        "scenarios_short": counts["scenarios_short"],
-        "captions_outside_pool": outside,
-        "trajectory": counts["trajectory"],
-        "trajectory_at_captioned": counts["trajectory_at_captioned"],
-    }
     summary = {
         "task": "sft",
         "format": format,
         "name": name,
-        "files": [path.name, *extras.values()],
-        "dataset": spec.dataset,
-        "root": str(spec.root),
-        "splits": chosen_splits,
-        "samples": selected,
-        "cot": counts["cot"],
-        "trajectory": counts["trajectory"],
-        "caption_share": round(counts["cot"] / selected, 6) if selected else 0.0,
-        "datasets": {spec.dataset: per_dataset},
-        "scenarios": counts["scenarios"],
-        "frames": stats.frames,
-        "frames_with_future": counts["eligible"],
-        "frames_without_future": counts["no_future"],
-        "frames_captioned": counts["captioned"],
-        "captions_stale": counts["captions_stale"],
-        "caption_source": captions.source,
-        "captions_superseded": captions.duplicates,
-        "images": len(builder.images.paths),
-        "reader_issues": stats.reader_issues,
-        "issues": stats.issues,  # the first 20, each naming its file and record
-        "stale_temporaries_removed": stale,
-        "lengths": lengths.to_json(),
-        "warnings": _sft_warnings(per_dataset, share, store is not None),
+        **walk.summary(
+            [path.name, *extras.values()], spec, chosen_splits, pool_stride, stale, store is not None
+        ),
         "settings": {
             "fraction": fraction,
             "caption_share": share,
