@@ -1,63 +1,68 @@
-"""Option parsing shared by commands (``k=v`` lists, sizes)."""
+"""Options shared by commands: the parsers of option text, and Typer parameters built from a
+declaration (:func:`declared_command`, how ``run`` gets its options from ``RunOptions``)."""
 
 from __future__ import annotations
 
-from poutine_label.errors import ConfigError
-from poutine_label.images import ImagePolicy, parse_pixels, parse_size
-from poutine_label.plugins import ReaderOptions
+import inspect
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
+import typer
 
-def parse_kv(items: list[str] | None, option: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(
-                f"{option} expects KEY=VALUE, got {item!r}", hint=f"for example {option} batch_size=8"
-            )
-        key, value = item.split("=", 1)
-        out[key.strip()] = value.strip()
-    return out
-
-
-def size_option(text: str, option: str) -> tuple[int, int]:
-    try:
-        return parse_size(text)
-    except ValueError as exc:
-        raise ConfigError(f"{option}: {exc}", hint=f"for example {option} 256x256") from exc
-
-
-def pixels_option(text: str, option: str) -> int:
-    try:
-        return parse_pixels(text)
-    except ValueError as exc:
-        raise ConfigError(f"{option}: {exc}", hint=f"for example {option} 512x512") from exc
-
-
-CURRENT_FRONT_PIXELS_HELP = (
-    "pixel budget of the current front view: 512x512 or 262144 (Qwen2.5-VL's smart_resize: aspect "
-    "kept, sides multiples of 28, never upscaled)"
+from poutine_label.pipeline.options import (
+    CURRENT_FRONT_PIXELS_HELP,
+    MAX_IMAGE_PIXELS_HELP,
+    OTHER_MAX_SIZE_HELP,
+    Option,
+    declared_options,
+    image_policy_options,
+    parse_kv,
+    pixels_option,
+    reader_options,
+    size_option,
 )
-OTHER_MAX_SIZE_HELP = "WxH box every other view is shrunk to fit in (aspect kept)"
+
+__all__ = [
+    "CURRENT_FRONT_PIXELS_HELP",
+    "MAX_IMAGE_PIXELS_HELP",
+    "OTHER_MAX_SIZE_HELP",
+    "declared_command",
+    "image_policy_options",
+    "parse_kv",
+    "pixels_option",
+    "reader_options",
+    "size_option",
+    "typer_parameter",
+]
+
+D = TypeVar("D")
 
 
-def image_policy_options(current_front_pixels: str, other_max_size: str) -> ImagePolicy:
-    """The labeller's :class:`ImagePolicy` from ``--current-front-pixels`` and ``--other-max-size``."""
-    return ImagePolicy(
-        pixels_option(current_front_pixels, "--current-front-pixels"),
-        size_option(other_max_size, "--other-max-size"),
+def typer_parameter(spec: Option) -> inspect.Parameter:
+    """The Typer parameter of one declared option: its flags, help, bounds and help panel."""
+    info = typer.Option(*spec.flags, help=spec.help, min=spec.min, max=spec.max, rich_help_panel=spec.group)
+    return inspect.Parameter(
+        spec.name,
+        inspect.Parameter.KEYWORD_ONLY,
+        default=inspect.Parameter.empty if spec.required else spec.default,
+        annotation=Annotated[spec.annotation, info],
     )
 
 
-MAX_IMAGE_PIXELS_HELP = (
-    "refuse (and name) an image over this many pixels instead of decoding it: 50000000 or 8000x6250 "
-    "(a decompression bomb or a wrong header)"
-)
+def declared_command(declaration: type[D]) -> Callable[[Callable[[D], None]], Callable[..., None]]:
+    """Make ``body(options)`` a Typer command whose parameters are the fields of ``declaration``
+    (a dataclass of ``pipeline.options.option`` fields): Typer reads the ``__signature__`` built
+    here, and the values it parses become one ``declaration`` instance."""
 
+    def wrap(body: Callable[[D], None]) -> Callable[..., None]:
+        def command(**values: Any) -> None:
+            body(declaration(**values))
 
-def reader_options(stride_s: float, reader_opt: list[str] | None, max_image_pixels: str) -> ReaderOptions:
-    """The :class:`ReaderOptions` of ``--stride-s``, ``--reader-opt`` and ``--max-image-pixels``."""
-    return ReaderOptions(
-        stride_s=stride_s,
-        extra=parse_kv(reader_opt, "--reader-opt"),
-        max_image_pixels=pixels_option(max_image_pixels, "--max-image-pixels"),
-    )
+        command.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+            [typer_parameter(spec) for spec in declared_options(declaration)]
+        )
+        command.__name__, command.__qualname__ = body.__name__, body.__qualname__
+        command.__doc__, command.__module__ = body.__doc__, body.__module__
+        return command
+
+    return wrap

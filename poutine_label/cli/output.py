@@ -16,12 +16,13 @@ import json
 import re
 import sys
 from collections.abc import Iterable, Sequence
-from enum import StrEnum
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 from rich.text import Text
+
+from poutine_label.pipeline.options import OutputFormat  # the --format of every command
 
 # C0 controls but tab and newline, DEL and C1 (ESC, CSI 0x9b and OSC 0x9d start terminal sequences),
 # the bidi embeddings, overrides, isolates and marks ("Trojan Source"), the line and paragraph
@@ -51,11 +52,6 @@ def json_text(data: Any, *, indent: int | None = None) -> str:
     ``\\uXXXX`` escapes: the same values once parsed, nothing a terminal acts on, always encodable."""
     text = json.dumps(data, indent=indent, ensure_ascii=False, default=str)
     return _UNSAFE_JSON.sub(lambda m: f"\\u{ord(m.group()):04x}", text)
-
-
-class OutputFormat(StrEnum):
-    table = "table"
-    json = "json"
 
 
 class SafeConsole(Console):

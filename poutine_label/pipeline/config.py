@@ -1,10 +1,16 @@
 """A run's configuration (:class:`RunConfig`): what ``poutine-label run`` was asked, as the
-executors read it and the run record keeps it (``to_json``)."""
+executors read it and the run record keeps it (``to_json``, one key per field).
+
+The command's options are declared in ``pipeline/options.py`` (:class:`RunOptions`), which builds
+this; a caller from Python builds it directly.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +21,14 @@ from poutine_label.pipeline.stopping import DEFAULT_GRACE_S
 from poutine_label.plugins import ReaderOptions, SamplingParams
 from poutine_label.schemas import answer_token_budget
 
-__all__ = ["RunConfig"]
+__all__ = ["ExecutorName", "RunConfig"]
+
+
+class ExecutorName(StrEnum):
+    """Where a run's stages run (``run --executor``; ``pipeline/executors.py``)."""
+
+    local = "local"  # this process and its feeder workers
+    ray = "ray"  # a Ray Data pipeline on a Ray cluster
 
 
 def _option_text(value: Any) -> str:
@@ -24,6 +37,9 @@ def _option_text(value: Any) -> str:
     if isinstance(value, list | tuple | dict):
         return json.dumps(list(value) if isinstance(value, tuple) else value)
     return str(value)
+
+
+_RAY = {"ray_only": True}
 
 
 @dataclass
@@ -50,47 +66,36 @@ class RunConfig:
     workers: int = 0
     queue_size: int = 64
     grace_s: float | None = DEFAULT_GRACE_S  # after a stop signal, drain for at most this long
-    # run --executor ray (pipeline/ray_executor.py); the local executor ignores these
-    executor: str = "local"  # local | ray
-    ray_address: str | None = None  # None: RAY_ADDRESS, else a running local cluster, else a new one
-    engine_actors: int = 1
-    ray_partitions: int | None = None  # None: the cluster's CPUs
-    ray_batch_size: int | None = None  # None: max_in_flight, else 64
-    gpus_per_actor: float | None = None  # None: from the engine (ray_executor.engine_resources)
-    cpus_per_actor: float | None = None  # None: 1 (ray_executor.engine_resources)
+    executor: str = ExecutorName.local  # an ExecutorName; a plain "local" or "ray" reads the same
+    # run --executor ray (pipeline/ray_executor.py); the local executor ignores these, and the
+    # record keeps them only for a Ray run
+    # None: RAY_ADDRESS, else a running local cluster, else a new one
+    ray_address: str | None = field(default=None, metadata=_RAY)
+    engine_actors: int = field(default=1, metadata=_RAY)
+    ray_partitions: int | None = field(default=None, metadata=_RAY)  # None: the cluster's CPUs
+    ray_batch_size: int | None = field(default=None, metadata=_RAY)  # None: max_in_flight, else 64
+    # None: from the engine, and 1 CPU (ray_executor.engine_resources)
+    gpus_per_actor: float | None = field(default=None, metadata=_RAY)
+    cpus_per_actor: float | None = field(default=None, metadata=_RAY)
 
     def to_json(self) -> dict[str, Any]:
+        """The run record's ``config``: every field by its name, as JSON."""
         return {
-            "dataset": self.dataset,
-            "root": str(self.root),
-            "store": str(self.store),
-            "engine": self.engine,
-            "model": self.model,
-            "model_revision": self.model_revision,
-            "split": self.split,
-            "limit": self.limit,
-            "strict": self.strict,
-            "engine_options": {k: _option_text(v) for k, v in self.engine_options.items()},
-            "reader_options": self.reader_options.to_json(),
-            "sampling": self.sampling.to_json(),
-            "retry": self.retry.to_json(),
-            "image_policy": self.image_policy.to_json(),
-            "max_in_flight": self.max_in_flight,
-            "redo": sorted(self.redo),
-            "shard": {"index": self.shard.index, "count": self.shard.count},
-            "workers": self.workers,
-            "grace_s": self.grace_s,
-            "executor": self.executor,
-            **(
-                {
-                    "ray_address": self.ray_address,
-                    "engine_actors": self.engine_actors,
-                    "ray_partitions": self.ray_partitions,
-                    "ray_batch_size": self.ray_batch_size,
-                    "gpus_per_actor": self.gpus_per_actor,
-                    "cpus_per_actor": self.cpus_per_actor,
-                }
-                if self.executor == "ray"
-                else {}
-            ),
+            f.name: _json_value(getattr(self, f.name))
+            for f in fields(self)
+            if not f.metadata.get("ray_only") or self.executor == ExecutorName.ray
         }
+
+
+def _json_value(value: Any) -> Any:
+    if hasattr(value, "to_json"):  # ReaderOptions, SamplingParams, RetryPolicy, ImagePolicy
+        return value.to_json()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):  # the shard
+        return dataclasses.asdict(value)
+    if isinstance(value, StrEnum | Path):
+        return str(value)
+    if isinstance(value, frozenset):
+        return sorted(value)
+    if isinstance(value, dict):  # the engine options
+        return {k: _option_text(v) for k, v in value.items()}
+    return value
