@@ -16,6 +16,7 @@ the CLI, so that the library turns the same text into the same configuration.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, fields
 from enum import StrEnum
 from pathlib import Path
@@ -92,7 +93,7 @@ class Option:
     # The key path of RunConfig.to_json() the value lands in ("sampling.top_p"); the field's own
     # name when it is copied as it is (after `convert`); None: the command's alone (not recorded).
     record: str | None = ""
-    convert: Any = None  # a callable applied before the copy into RunConfig
+    convert: Callable[[Any], Any] | None = None  # applied before the copy into RunConfig
     name: str = ""
     annotation: Any = None
     default: Any = None
@@ -106,7 +107,7 @@ def option(
     min: float | None = None,
     max: float | None = None,
     record: str | None = "",
-    convert: Any = None,
+    convert: Callable[[Any], Any] | None = None,
 ) -> Option:
     """The metadata of one field of a declaration such as :class:`RunOptions`:
     ``name: Annotated[type, option(group, help, *flags, ...)] = default``."""
