@@ -38,6 +38,11 @@ MAX_ACCEL_MPS2 = 100.0
 MAX_WINDOW_S = 60.0  # image times relative to the frame
 MAX_SIDE_PX = 65_535
 MAX_TEXT_CHARS = 10_000
+# The largest image (width x height) a reader or decoder accepts by default: bigger is a
+# decompression bomb or a wrong header, refused with a named reason. A reader holds its own limit
+# (``ReaderOptions.max_image_pixels``, ``--max-image-pixels``) and passes it: no process-wide one.
+# 8K video is 33 MP.
+DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
 # A frame key's dataset, split and scenario id (``frames.FrameKey`` checks both on construction).
 KEY_PATTERN = r"^[A-Za-z0-9_.\-]+$"
 MAX_KEY_PART_CHARS = 200
@@ -165,6 +170,29 @@ class CalibrationValues(_Strict):
 # ---------------------------------------------------------------------------------- validation
 class InvalidValue(ValueError):
     """A value that cannot be stored or shown to a model; the message names the field and the reason."""
+
+
+_KEY_PART = TypeAdapter(KeyPart)
+_INDEX = TypeAdapter(Index)
+
+
+def check_key(dataset: Any, split: Any, scenario_id: Any, frame_index: Any) -> None:
+    """Raise :class:`InvalidValue` unless the parts of a frame key fit the store's key columns
+    (``frames.FrameKey`` checks itself with this on construction: one rule for both)."""
+    for name, value in (("dataset", dataset), ("split", split), ("scenario_id", scenario_id)):
+        try:
+            _KEY_PART.validate_python(value)
+        except ValidationError:
+            raise InvalidValue(
+                f"FrameKey.{name} must match [A-Za-z0-9_.-]+ (at most {MAX_KEY_PART_CHARS} characters),"
+                f" got {repr(value)[:100]}"
+            ) from None
+    try:
+        _INDEX.validate_python(frame_index)
+    except ValidationError:
+        raise InvalidValue(
+            f"FrameKey.frame_index must be an int in [0, {INT32_MAX}], got {frame_index!r}"
+        ) from None
 
 
 def describe(exc: ValidationError, limit: int = 3) -> str:

@@ -20,7 +20,6 @@ to turn the ``ValueError`` of a bad frame into an issue naming its file and reco
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -28,14 +27,12 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from poutine_label.columns import (
-    INT32_MAX,
+    DEFAULT_MAX_IMAGE_PIXELS,
     INTENTS,
-    KEY_PATTERN,
-    MAX_KEY_PART_CHARS,
+    check_key,
     check_motion,
     validate_frame_values,
 )
-from poutine_label.images import pixel_limit as current_pixel_limit
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -50,8 +47,6 @@ PAST_TIMES_S: tuple[float, ...] = tuple(-(PAST_STEPS - 1 - i) / TRAJECTORY_HZ fo
 FUTURE_TIMES_S: tuple[float, ...] = tuple((i + 1) / TRAJECTORY_HZ for i in range(FUTURE_STEPS))
 IMAGE_WINDOW_S: tuple[float, ...] = (-1.0, -0.5, 0.0)
 
-_KEY_PART = re.compile(KEY_PATTERN)
-
 
 @dataclass(frozen=True, slots=True, order=True)
 class FrameKey:
@@ -63,19 +58,22 @@ class FrameKey:
     frame_index: int
 
     def __post_init__(self) -> None:
-        for name in ("dataset", "split", "scenario_id"):
-            value = getattr(self, name)
-            if not isinstance(value, str) or not _KEY_PART.match(value) or len(value) > MAX_KEY_PART_CHARS:
-                raise ValueError(
-                    f"FrameKey.{name} must match [A-Za-z0-9_.-]+ (at most {MAX_KEY_PART_CHARS} characters),"
-                    f" got {repr(value)[:100]}"
-                )
-        index = self.frame_index
-        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index <= INT32_MAX:
-            raise ValueError(f"FrameKey.frame_index must be an int in [0, {INT32_MAX}], got {index!r}")
+        # the store's key columns' own rule (``columns.KeyPart``, ``columns.Index``), so a key that
+        # exists can be stored
+        check_key(self.dataset, self.split, self.scenario_id, self.frame_index)
 
     def __str__(self) -> str:
         return f"{self.dataset}/{self.split}/{self.scenario_id}/{self.frame_index}"
+
+    def columns(self) -> dict[str, Any]:
+        """The store's key columns (``columns.KeyColumns``) of this key."""
+        return {
+            "frame_key": str(self),
+            "dataset": self.dataset,
+            "split": self.split,
+            "scenario_id": self.scenario_id,
+            "frame_index": self.frame_index,
+        }
 
     @classmethod
     def parse(cls, text: str) -> FrameKey:
@@ -162,6 +160,9 @@ class Frame:
     extras: dict[str, Any] = field(default_factory=dict)
     # Where the frame was read (file, record), so that a later stage can name it in an issue.
     origin: tuple[str, str] | None = None
+    # The most pixels one view may have: the reader's limit (``Reader.max_image_pixels``), checked
+    # on construction; passed by the reader, never read from the process.
+    max_image_pixels: int = field(default=DEFAULT_MAX_IMAGE_PIXELS, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         self.past_xy = _as_xy(self.past_xy, PAST_STEPS, "past_xy", self.key)
@@ -226,14 +227,10 @@ def xy_list(arr: np.ndarray | None) -> list[list[float]] | None:
     return [[float(x), float(y)] for x, y in np.asarray(arr, dtype=np.float64)]
 
 
-def frame_inputs(frame: Frame) -> dict[str, Any]:
-    """The prompt inputs of a frame as plain JSON data: what a trainer needs beside the caption."""
+def frame_values(frame: Frame) -> dict[str, Any]:
+    """The values of a frame that the store keeps as they are (``columns.FrameValues``), as plain data:
+    the part of a caption row's inputs (``pipeline.jobs``) and of :func:`frame_inputs` they share."""
     return {
-        "key": str(frame.key),
-        "dataset": frame.key.dataset,
-        "split": frame.key.split,
-        "scenario_id": frame.key.scenario_id,
-        "frame_index": frame.key.frame_index,
         "intent": frame.intent,
         "speed_mps": float(frame.speed_mps),
         "accel_mps2": None if frame.accel_mps2 is None else float(frame.accel_mps2),
@@ -244,6 +241,21 @@ def frame_inputs(frame: Frame) -> dict[str, Any]:
             {"score": float(p.score), "trajectory": xy_list(p.trajectory_xy)} for p in frame.preference
         ],
         "front_camera": frame.front_camera,
+    }
+
+
+def calibrations_json(frame: Frame) -> dict[str, Any]:
+    """The frame's camera calibrations as JSON data, by camera name (sorted)."""
+    return {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())}
+
+
+def frame_inputs(frame: Frame) -> dict[str, Any]:
+    """The prompt inputs of a frame as plain JSON data: what a trainer needs beside the caption."""
+    key = frame.key.columns()
+    return {
+        "key": key.pop("frame_key"),
+        **key,
+        **frame_values(frame),
         "views": [
             {
                 "camera": v.camera,
@@ -254,16 +266,16 @@ def frame_inputs(frame: Frame) -> dict[str, Any]:
             }
             for v in frame.view_order()
         ],
-        "calibrations": {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())},
+        "calibrations": calibrations_json(frame),
     }
 
 
 def validate_frame(frame: Frame, pixel_limit: int | None = None) -> None:
     """Raise ``columns.InvalidValue`` unless every value of ``frame`` fits the store and the prompt.
 
-    ``pixel_limit`` defaults to the limit in force (``images.pixel_limit``).
+    ``pixel_limit`` defaults to the frame's own (``Frame.max_image_pixels``, the reader's).
     """
     check_motion(frame.speed_mps, frame.accel_mps2)  # before frame_inputs() turns them into floats
     views = [{"camera": v.camera, "t_s": v.t_s, "width": v.width, "height": v.height} for v in frame.views]
-    limit = current_pixel_limit() if pixel_limit is None else pixel_limit
+    limit = frame.max_image_pixels if pixel_limit is None else pixel_limit
     validate_frame_values(frame_inputs(frame), views, limit)

@@ -29,7 +29,7 @@ from typing import Literal
 
 from PIL import Image
 
-from poutine_label.columns import InvalidValue, check_pixels
+from poutine_label.columns import DEFAULT_MAX_IMAGE_PIXELS, InvalidValue, check_pixels
 
 try:  # libjpeg-turbo scaled decoding; Pillow's draft mode is the fallback
     import simplejpeg
@@ -43,41 +43,25 @@ QWEN_MAX_PIXELS = 28 * 28 * 1280  # the Qwen2.5-VL image processor's default cap
 
 DEFAULT_CURRENT_FRONT_PIXELS = 512 * 512
 DEFAULT_OTHER_MAX = (256, 256)
-# The largest image (width x height) a reader or decoder accepts: bigger is a decompression bomb
-# or a wrong header, refused with a named reason (``--max-image-pixels``). 8K video is 33 MP.
-DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
-_pixel_limit = DEFAULT_MAX_IMAGE_PIXELS
-Image.MAX_IMAGE_PIXELS = DEFAULT_MAX_IMAGE_PIXELS
 
 
-def pixel_limit() -> int:
-    """The pixel limit in force in this process (see :func:`set_pixel_limit`)."""
-    return _pixel_limit
+def open_image(data: bytes | Path, *, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> Image.Image:
+    """Open an image (header only) and refuse it when it is over ``max_pixels`` pixels.
 
-
-def set_pixel_limit(pixels: int) -> None:
-    """Set this process's pixel limit; Pillow's own bomb guard follows it (it raises past 2x)."""
-    global _pixel_limit
-    if not isinstance(pixels, int) or isinstance(pixels, bool) or pixels < 1:
-        raise ValueError(f"the pixel limit must be a positive integer, got {pixels!r}")
-    _pixel_limit = pixels
-    Image.MAX_IMAGE_PIXELS = pixels
-
-
-def open_image(data: bytes | Path) -> Image.Image:
-    """Open an image (header only) and refuse it when it is over the pixel limit.
-
-    Pillow's ``DecompressionBombError`` (raised past twice its limit) becomes ``InvalidValue`` too,
-    so a caller catches one ``ValueError`` for every image that must not be decoded.
+    The limit is the caller's (a reader's ``max_image_pixels``, ``--max-image-pixels``): nothing in
+    the process holds one, so two readers with different limits each keep theirs. Pillow's own
+    ``DecompressionBombError`` (its process-wide guard, past twice ``Image.MAX_IMAGE_PIXELS``)
+    becomes ``InvalidValue`` too, so a caller catches one ``ValueError`` for every image that must
+    not be decoded.
     """
     try:
         with warnings.catch_warnings():  # past the limit is refused below; Pillow's warning adds nothing
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             img = Image.open(io.BytesIO(data) if isinstance(data, bytes) else data)
     except Image.DecompressionBombError as exc:
-        raise InvalidValue(f"image over the pixel limit of {_pixel_limit:,} px ({exc})") from None
+        raise InvalidValue(f"image over the pixel limit of {max_pixels:,} px ({exc})") from None
     try:
-        check_pixels(*img.size, _pixel_limit)
+        check_pixels(*img.size, max_pixels)
     except InvalidValue:
         img.close()
         raise
@@ -229,13 +213,16 @@ def _decode_jpeg_scaled(data: bytes, native: tuple[int, int], target: tuple[int,
     return Image.fromarray(arr, "RGB")
 
 
-def decode_image_bytes(data: bytes, resize: Resize | None = None) -> Image.Image:
+def decode_image_bytes(
+    data: bytes, resize: Resize | None = None, *, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> Image.Image:
     """Decode encoded image bytes; JPEGs are DCT-scaled to the smallest size >= the target first.
 
     The output size is computed from the native size, before DCT scaling shrinks the image, so it
-    is the same with or without scaling (and equals ``resize.output_size(native)``).
+    is the same with or without scaling (and equals ``resize.output_size(native)``). An image over
+    ``max_pixels`` is refused before any pixel is decoded (:func:`open_image`).
     """
-    img = open_image(data)
+    img = open_image(data, max_pixels=max_pixels)
     if resize is None:
         img.load()
         return apply_resize(img, None)
@@ -250,19 +237,23 @@ def decode_image_bytes(data: bytes, resize: Resize | None = None) -> Image.Image
     return apply_resize(img, Resize("exact", *target))
 
 
-def decode_image_file(path: Path, resize: Resize | None = None) -> Image.Image:
-    return decode_image_bytes(Path(path).read_bytes(), resize)
+def decode_image_file(
+    path: Path, resize: Resize | None = None, *, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> Image.Image:
+    return decode_image_bytes(Path(path).read_bytes(), resize, max_pixels=max_pixels)
 
 
 @dataclass(frozen=True, slots=True)
 class FileImage:
-    """An image file on disk; ``ref`` is the path relative to the dataset root."""
+    """An image file on disk; ``ref`` is the path relative to the dataset root; ``max_pixels`` is
+    the owning reader's pixel limit (``Reader.max_image_pixels``)."""
 
     path: Path
     ref: str
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
     def load(self, resize: Resize | None = None) -> Image.Image:
-        return decode_image_file(self.path, resize)
+        return decode_image_file(self.path, resize, max_pixels=self.max_pixels)
 
 
 @dataclass(frozen=True, slots=True)

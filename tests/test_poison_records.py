@@ -25,8 +25,7 @@ from PIL import Image
 
 from poutine_label.cli.main import app
 from poutine_label.columns import MAX_KEY_PART_CHARS, InvalidValue, KeyColumns, validate_job_columns
-from poutine_label.frames import FrameKey, ReaderIssue
-from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, set_pixel_limit
+from poutine_label.frames import Frame, FrameKey, ReaderIssue, validate_frame
 from poutine_label.pipeline import RunConfig, run
 from poutine_label.plugins import ReaderOptions, open_reader
 from poutine_label.store import CaptionStore
@@ -214,13 +213,30 @@ def _lines_bytes(root: Path) -> list[bytes]:
 
 def test_the_pixel_limit_is_configurable(dataset, tmp_path):
     """A limit below the demo's 960 x 600 front view refuses it; the default accepts it."""
-    try:
-        small = open_reader("frames-jsonl", dataset, ReaderOptions(max_image_pixels=500_000))
-        issues = [i for i in small.iter_frames() if isinstance(i, ReaderIssue)]
-        assert issues and all("over the limit of 500,000 px" in i.reason for i in issues)
-    finally:
-        set_pixel_limit(DEFAULT_MAX_IMAGE_PIXELS)
+    small = open_reader("frames-jsonl", dataset, ReaderOptions(max_image_pixels=500_000))
+    issues = [i for i in small.iter_frames() if isinstance(i, ReaderIssue)]
+    assert issues and all("over the limit of 500,000 px" in i.reason for i in issues)
     assert not [i for i in open_reader("frames-jsonl", dataset).iter_frames() if isinstance(i, ReaderIssue)]
+
+
+def test_two_readers_in_one_process_keep_their_own_pixel_limits(dataset):
+    """The limit is the reader's, passed to what it opens and to its frames: no process-wide state."""
+    small = open_reader("frames-jsonl", dataset, ReaderOptions(max_image_pixels=500_000))
+    large = open_reader("frames-jsonl", dataset)  # opened after the small one, read before it
+    frames = [f for f in large.iter_frames() if isinstance(f, Frame)]
+    assert frames and not [i for i in large.iter_frames() if isinstance(i, ReaderIssue)]
+    assert {f.max_image_pixels for f in frames} == {large.max_image_pixels}
+    small_items = list(small.iter_frames())
+    assert small_items and all(isinstance(i, ReaderIssue) for i in small_items)
+    # the large reader's images still decode after the small one refused them, and a frame keeps
+    # its reader's limit when it is checked again (as the feeder does)
+    frame = next(f for f in large.iter_frames() if isinstance(f, Frame))
+    assert frame.current_front.load(None).size == (frame.current_front.width, frame.current_front.height)
+    validate_frame(frame)
+    with pytest.raises(ValueError, match="over the limit of 500,000 px"):
+        validate_frame(frame, 500_000)
+    with pytest.raises(ValueError, match="over the limit of 500,000 px"):
+        small.resolve_image(frame.current_front.source.ref).load(None)
 
 
 def test_datasets_dump_names_a_bomb(dataset, runner):

@@ -13,36 +13,23 @@ from dataclasses import dataclass
 from typing import Any
 
 from poutine_label.chat import ChatMessage
-from poutine_label.frames import Frame, xy_list
+from poutine_label.frames import Frame, calibrations_json, frame_values
 from poutine_label.images import ImagePolicy
 from poutine_label.prompts import PreparedPrompt, render_annotation_prompt
 
 
 def key_columns(frame: Frame) -> dict[str, Any]:
-    return {
-        "frame_key": str(frame.key),
-        "dataset": frame.key.dataset,
-        "split": frame.key.split,
-        "scenario_id": frame.key.scenario_id,
-        "frame_index": frame.key.frame_index,
-    }
+    return frame.key.columns()
 
 
 def input_columns(prepared: PreparedPrompt) -> dict[str, Any]:
+    """``columns.InputColumns`` of a prepared frame: its values (``frames.frame_values``, as every
+    other view of a frame has them) and the prepared images."""
     frame = prepared.frame
     return {
-        "intent": frame.intent,
-        "speed_mps": float(frame.speed_mps),
-        "accel_mps2": None if frame.accel_mps2 is None else float(frame.accel_mps2),
-        "category": frame.category,
-        "past": xy_list(frame.past_xy),
-        "future": xy_list(frame.future_xy),
-        "preference": [{"score": p.score, "trajectory": xy_list(p.trajectory_xy)} for p in frame.preference],
-        "front_camera": frame.front_camera,
+        **frame_values(frame),
         "images": [img.columns() for img in prepared.images],
-        "calibrations_json": json.dumps(
-            {name: cal.to_json() for name, cal in sorted(frame.calibrations.items())}, sort_keys=True
-        ),
+        "calibrations_json": json.dumps(calibrations_json(frame), sort_keys=True),
     }
 
 

@@ -33,11 +33,11 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import metadata
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Generic, Literal, TypeVar, cast, get_args, get_origin
 
 from poutine_label.errors import PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
-from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy
 from poutine_label.plugins.generation import GenerationRequest as GenerationRequest
 from poutine_label.plugins.generation import GenerationResult as GenerationResult
 from poutine_label.plugins.generation import SamplingParams as SamplingParams
@@ -50,6 +50,30 @@ from poutine_label.plugins.streaming import ChunkedStream, EngineStream
 READERS_GROUP = "poutine_label.readers"
 ENGINES_GROUP = "poutine_label.engines"
 OWN_DISTRIBUTION = "poutine-label"
+# A plugin's options model: ``Reader[CovlaOptions]`` makes ``self.settings`` a ``CovlaOptions``.
+OptionsT = TypeVar("OptionsT", bound=PluginOptions)
+
+
+def _declare_options(cls: type, base: type) -> None:
+    """``Options`` of a plugin class from its generic argument (``class R(Reader[MyOptions])``).
+
+    The argument types ``settings`` (readers) or ``options`` (engines) for type checkers, and
+    ``Options`` is what the core converts the user's strings through at run time: a class that names
+    both must name one model (or a subclass of it), else it is a ``TypeError`` at definition.
+    """
+    for generic in cls.__dict__.get("__orig_bases__", ()):
+        origin = get_origin(generic)
+        if not (isinstance(origin, type) and issubclass(origin, base)):
+            continue
+        (argument,) = get_args(generic)
+        if not (isinstance(argument, type) and issubclass(argument, PluginOptions)):
+            return  # still generic (a TypeVar): a subclass names the model
+        declared = cls.__dict__.get("Options")
+        if declared is None:
+            setattr(cls, "Options", argument)  # noqa: B010 - a ClassVar of the base, set on the subclass
+        elif not (isinstance(declared, type) and issubclass(declared, argument)):
+            raise TypeError(f"{cls.__qualname__}.Options is {declared!r}, its base says {argument.__name__}")
+        return
 
 
 # --------------------------------------------------------------------------------------------- readers
@@ -92,17 +116,25 @@ class ReaderOptions:
         return cls(stride_s=stride, max_image_pixels=pixels, extra=extra)
 
 
-class Reader(ABC):
+class Reader(ABC, Generic[OptionsT]):
     """Reads one dataset format and yields annotation frames.
 
     ``iter_frames`` yields :class:`~poutine_label.frames.Frame` objects, in a deterministic order,
     and a :class:`~poutine_label.frames.ReaderIssue` for each piece of bad input (naming the file,
     record and reason) instead of raising; the caller skips it, or stops under ``--strict``.
 
-    ``Options`` declares the reader's own options (``--reader-opt``): a
-    :class:`~poutine_label.plugins.options.PluginOptions` model, converted from ``options.extra``
-    on construction and kept, typed, as ``self.settings``. A reader that declares none takes none
-    (``NoOptions``): an unknown option is refused with one line naming the reader, as for engines.
+    The reader's own options (``--reader-opt``) are a
+    :class:`~poutine_label.plugins.options.PluginOptions` model named as the generic argument
+    (``class MyReader(Reader[MyOptions])``, which sets ``Options``) or in ``Options``; converted
+    from ``options.extra`` on construction and kept, typed, as ``self.settings``. A reader that
+    declares none takes none (``NoOptions``): an unknown option is refused with one line naming
+    the reader, as for engines. ``poutine_label.plugins.toolkit`` holds what readers share (the
+    time grids, poses, the intent rule, stride and partition helpers).
+
+    The reader's pixel limit is ``self.max_image_pixels`` (``ReaderOptions.max_image_pixels``):
+    pass it to ``images.open_image(..., max_pixels=...)``, to the image sources that decode
+    (``FileImage(..., max_pixels=...)``) and to each ``Frame(max_image_pixels=...)``; nothing in
+    the process holds a limit, so two readers with different ones each keep theirs.
     """
 
     dataset_id: ClassVar[str]
@@ -125,18 +157,26 @@ class Reader(ABC):
     # without ``--dataset`` scores on the only installed reader that says so.
     rated_trajectories: ClassVar[bool] = False
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _declare_options(cls, Reader)
+
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
         self.options = options or ReaderOptions()
-        self.settings: PluginOptions = self.parse_options(self.options.extra)
-        # The limit is process-wide, like Pillow's own: the decoders of this reader's images see it.
-        set_pixel_limit(self.options.max_image_pixels)
+        self.settings: OptionsT = self.parse_options(self.options.extra)
+
+    @property
+    def max_image_pixels(self) -> int:
+        """The most pixels one image of this reader may have (``--max-image-pixels``)."""
+        return self.options.max_image_pixels
 
     @classmethod
-    def parse_options(cls, raw: dict[str, Any] | None) -> PluginOptions:
+    def parse_options(cls: type[Reader[OptionsT]], raw: dict[str, Any] | None) -> OptionsT:
         """``raw`` (``--reader-opt`` strings or values) as this reader's ``Options``; a bad one is a
         :class:`~poutine_label.errors.ConfigError` naming the reader."""
-        return parse_plugin_options("reader", registered_name(READERS_GROUP, cls), cls.Options, raw)
+        parsed = parse_plugin_options("reader", registered_name(READERS_GROUP, cls), cls.Options, raw)
+        return cast(OptionsT, parsed)  # ``Options`` is the generic argument (``_declare_options``)
 
     @abstractmethod
     def splits(self) -> list[str]:
@@ -201,7 +241,7 @@ class EngineConfig:
 DEFAULT_IN_FLIGHT = 8
 
 
-class Engine(ABC):
+class Engine(ABC, Generic[OptionsT]):
     """Answers rendered chat requests. Validation, retries and failure records live in the core.
 
     The run drives an engine through a stream (``streaming.py``): it submits each request when
@@ -214,23 +254,30 @@ class Engine(ABC):
     * :class:`~poutine_label.plugins.streaming.AsyncEngine`'s ``async agenerate(request)``: every
       request in flight runs concurrently and returns when it is done (vLLM, HTTP endpoints).
 
-    ``Options`` declares the engine's options (``--engine-opt``): a
-    :class:`~poutine_label.plugins.options.PluginOptions` model, converted from
-    ``config.options`` on construction and kept, typed, as ``self.options``. The default takes none.
+    The engine's options (``--engine-opt``) are a
+    :class:`~poutine_label.plugins.options.PluginOptions` model named as the generic argument
+    (``class MyEngine(Engine[MyOptions])``, which sets ``Options``) or in ``Options``, converted
+    from ``config.options`` on construction and kept, typed, as ``self.options``. The default
+    takes none.
     """
 
     description: ClassVar[str] = ""
     Options: ClassVar[type[PluginOptions]] = NoOptions
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _declare_options(cls, Engine)
+
     def __init__(self, config: EngineConfig) -> None:
         self.config = config
-        self.options: PluginOptions = self.parse_options(config.options)
+        self.options: OptionsT = self.parse_options(config.options)
 
     @classmethod
-    def parse_options(cls, raw: dict[str, Any] | None) -> PluginOptions:
+    def parse_options(cls: type[Engine[OptionsT]], raw: Mapping[str, Any] | None) -> OptionsT:
         """``raw`` (``--engine-opt`` strings or values) as this engine's ``Options``; a bad one is a
         :class:`~poutine_label.errors.ConfigError` naming the engine (needs no engine built)."""
-        return parse_plugin_options("engine", registered_name(ENGINES_GROUP, cls), cls.Options, raw)
+        parsed = parse_plugin_options("engine", registered_name(ENGINES_GROUP, cls), cls.Options, raw)
+        return cast(OptionsT, parsed)  # ``Options`` is the generic argument (``_declare_options``)
 
     @abstractmethod
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
@@ -249,7 +296,7 @@ class Engine(ABC):
         """Provenance: model, revision, package versions."""
         return {"model": self.config.model}
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def close(self) -> None:
         """Free the model; called once at the end of a run."""
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from poutine_label.images import Resize, apply_resize
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, Resize, apply_resize
 from poutine_label_covla.video import (
     DecodeStats,
     Kept,
@@ -47,6 +47,7 @@ class ClipFrames:
     wants: Wants
     expected_frames: int  # the states file's record count
     stats: DecodeStats = field(default_factory=DecodeStats)
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS  # the reader's pixel limit (archive PNGs)
     _kept: Kept | None = field(default=None, init=False, repr=False)
     _lost: str | None = field(default=None, init=False, repr=False)  # why wanted frames are missing
 
@@ -90,7 +91,7 @@ class ClipFrames:
     def _read_archive(self) -> str | None:
         assert self._kept is not None
         try:
-            read_archive(self.path, self.wants, self._kept)
+            read_archive(self.path, self.wants, self._kept, max_pixels=self.max_pixels)
         except MediaError as exc:
             where = f"near frame {exc.frame}" if exc.frame is not None else "before its first frame"
             return f"the image archive breaks off {where} ({exc.reason})"

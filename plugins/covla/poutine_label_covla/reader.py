@@ -2,7 +2,8 @@
 
 For each scene (sorted by id) the reader parses the states file (and the captions, if present),
 checks its record count against the video's header, picks the annotation frames, rebuilds their
-4 Hz past and future (:mod:`.trajectory`), derives the intent (:mod:`.intent`) and yields the
+4 Hz past and future (:mod:`.trajectory`), derives the intent (the core's rule:
+``poutine_label.plugins.toolkit.intent_from_future``) and yields the
 clip's frames. Their views share the clip's :class:`~.clip.ClipFrames`: the first image looked at
 decodes the clip in one pass (:mod:`.video`), keeping only the frames the clip's annotation
 frames show, so whatever never looks at pixels (dump without images, prompt, dry runs, resumed
@@ -42,14 +43,12 @@ import math
 from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, cast
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BeforeValidator, Field
 
-from poutine_label.errors import ConfigError
 from poutine_label.frames import (
-    IMAGE_WINDOW_S,
     CameraCalibration,
     Frame,
     FrameKey,
@@ -61,9 +60,17 @@ from poutine_label.frames import (
 from poutine_label.images import FileImage, Resize
 from poutine_label.plugins import Reader, ReaderOptions
 from poutine_label.plugins.options import PluginOptions, lower
+from poutine_label.plugins.toolkit import (
+    IMAGE_WINDOW_S,
+    TURN_THRESHOLD_RAD,
+    Partition,
+    grid_offsets,
+    intent_from_future,
+    stride_grid,
+    stride_steps,
+)
 from poutine_label_covla.camera import FRONT, calibration_from_record
 from poutine_label_covla.clip import ClipFrameImage, ClipFrames
-from poutine_label_covla.intent import TURN_THRESHOLD_RAD, derive_intent
 from poutine_label_covla.jsonstream import FrameRecords, read_frame_records
 from poutine_label_covla.layout import FULL, Layout, Scene, discover
 from poutine_label_covla.trajectory import (
@@ -102,7 +109,7 @@ PROMPT_VARIANTS: dict[str, dict[str, dict[str, str]]] = {
         }
     },
 }
-WINDOW_OFFSETS: tuple[int, ...] = tuple(round(t * FPS) for t in IMAGE_WINDOW_S)  # -20, -10, 0
+WINDOW_OFFSETS = grid_offsets(IMAGE_WINDOW_S, FPS)  # -20, -10, 0
 
 
 class CovlaOptions(PluginOptions):
@@ -147,26 +154,22 @@ class _Prepared:
     caption: dict[str, Any] | None
 
 
-class CovlaReader(Reader):
+class CovlaReader(Reader[CovlaOptions]):
     dataset_id: ClassVar[str] = DATASET
     # Training frames have the annotation frames' inputs (the front camera at t = -1.0, -0.5, 0 s,
     # the rebuilt past and future), so ``purpose`` changes only the stride the caller asks and when
     # a clip is decoded (training: before its frames are yielded, so lost frames are ReaderIssues).
     native_stride_s: ClassVar[float | None] = 1.0 / FPS
     sft_fraction: ClassVar[float] = 0.1  # the paper: 10 % of CoVLA frames
-    Options = CovlaOptions
     prompt_variants: ClassVar[Mapping[str, Mapping[str, Mapping[str, str]]]] = PROMPT_VARIANTS
     description: ClassVar[str] = "CoVLA full release or Mini as downloaded (videos or PNGs, states, captions)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         super().__init__(root, options)
-        settings = cast(CovlaOptions, self.settings)
-        self.layout_option = settings.layout
-        self.mini_source = settings.mini_source
-        self.turn_threshold_rad = settings.turn_threshold_rad
-        if self.options.stride_s <= 0:
-            raise ConfigError(f"covla: stride_s must be positive, got {self.options.stride_s}")
-        self.stride_frames = max(1, round(self.options.stride_s * FPS))
+        self.layout_option = self.settings.layout
+        self.mini_source = self.settings.mini_source
+        self.turn_threshold_rad = self.settings.turn_threshold_rad
+        self.stride_frames = stride_steps(self.options.stride_s, FPS, "CoVLA")
         self.decode_stats = DecodeStats()  # summed over the clips decoded so far (the benchmark reads it)
         self._found: Layout | None = None  # see _layout
 
@@ -188,19 +191,19 @@ class CovlaReader(Reader):
     ) -> Iterator[FrameOrIssue]:
         if split not in (None, SPLIT):
             return
-        wanted = None if scenarios is None else set(scenarios)
+        part = Partition.of(scenarios)
         try:
             layout = self._layout()
         except (FileNotFoundError, ValueError) as exc:
-            if not wanted:
+            if part.owns_unscoped_issues:
                 yield ReaderIssue(str(self.root), "", str(exc))
             return
-        if not layout.scenes and not wanted:
+        if not layout.scenes and part.owns_unscoped_issues:
             yield ReaderIssue(
                 str(self.root), "", "no CoVLA scenes found (no states/*.jsonl and no videos or images)"
             )
         for scene in layout.scenes:
-            if wanted is not None and scene.scenario_id not in wanted:
+            if not part.reads(scene.scenario_id):
                 continue  # another partition's clip: not even its states file is read
             yield from self._scene(layout, scene)
 
@@ -226,12 +229,12 @@ class CovlaReader(Reader):
         if not path.is_file():
             raise FileNotFoundError(f"{rel!r} not found under {self.root}")
         if not fragment:
-            return FileImage(path, ref)
+            return FileImage(path, ref, self.max_image_pixels)
         if not fragment.startswith("frame=") or not fragment[6:].isdigit():
             raise ValueError(f"not a covla image ref: {ref!r}")
         index = int(fragment[6:])
         if rel.endswith(".tar.gz"):
-            return ArchiveFrameImage(path, index, ref)
+            return ArchiveFrameImage(path, index, ref, self.max_image_pixels)
         return VideoFrameImage(path, index, ref)
 
     # ------------------------------------------------------------------ one scene
@@ -258,7 +261,12 @@ class CovlaReader(Reader):
         media = scene.video if scene.source_kind == "video" else scene.image_tar
         if media is not None and scene.source_kind in ("video", "tar"):
             clip = ClipFrames(
-                media, scene.source_kind, self._wants(prepared), loaded.n_frames, self.decode_stats
+                media,
+                scene.source_kind,
+                self._wants(prepared),
+                loaded.n_frames,
+                self.decode_stats,
+                self.max_image_pixels,
             )
             if self.options.purpose == "training":
                 clip.read()  # export writes these images anyway: name the lost frames before yielding
@@ -288,6 +296,7 @@ class CovlaReader(Reader):
                     calibrations={FRONT: p.calibration} if p.calibration is not None else {},
                     extras={"covla_caption": p.caption} if p.caption is not None else {},
                     origin=(str(scene.states), f"frame {p.t}"),
+                    max_image_pixels=self.max_image_pixels,
                 )
             except ValueError as exc:  # a value the store cannot hold (NaN speed, ...)
                 yield ReaderIssue(
@@ -370,8 +379,9 @@ class CovlaReader(Reader):
             traj = usable_trajectory(record)
             if traj is not None:
                 trajectories[f] = traj
-        first = math.ceil(PAST_FRAMES / self.stride_frames) * self.stride_frames
-        for t in range(first, loaded.n_frames - FUTURE_FRAMES, self.stride_frames):
+        # every stride from frame 0, with the whole -3.75 ... +5 s span inside the clip
+        last = loaded.n_frames - 1 - FUTURE_FRAMES
+        for t in stride_grid(PAST_FRAMES, last, self.stride_frames, origin=0):
             key = str(FrameKey(DATASET, SPLIT, scene.scenario_id, t))
             rec = states.records.get(t)
             if rec is None:
@@ -397,7 +407,7 @@ class CovlaReader(Reader):
                 t=t,
                 past=rebuilt.past_xy,
                 future=rebuilt.future_xy,
-                intent=derive_intent(rebuilt.future_xy, self.turn_threshold_rad),
+                intent=intent_from_future(rebuilt.future_xy, self.turn_threshold_rad),
                 speed=float(speed),
                 accel=accel,
                 calibration=calibration_from_record(rec, *loaded.calibration_size),
@@ -426,7 +436,7 @@ class CovlaReader(Reader):
             path = self._png_path(scene, loaded.states, f)
             if not path.is_file():
                 raise _MissingImage(str(path), f, "image not found")
-            return View(FRONT, t_s, width, height, FileImage(path, self._rel(path)))
+            return View(FRONT, t_s, width, height, FileImage(path, self._rel(path), self.max_image_pixels))
         lost = clip.lost(f)  # known once the clip has been read (by an earlier frame's load)
         if lost is not None:
             raise _MissingImage(str(clip.path), f, lost)

@@ -38,11 +38,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from poutine_label.frames import FUTURE_TIMES_S, PAST_TIMES_S
+from poutine_label.plugins.toolkit import FUTURE_TIMES_S, PAST_TIMES_S, Pose, compose, grid_offsets, invert
 
 FPS = 20
-PAST_OFFSETS: tuple[int, ...] = tuple(round(t * FPS) for t in PAST_TIMES_S)  # -75, -70, ..., 0
-FUTURE_OFFSETS: tuple[int, ...] = tuple(round(t * FPS) for t in FUTURE_TIMES_S)  # 5, 10, ..., 100
+PAST_OFFSETS = grid_offsets(PAST_TIMES_S, FPS)  # -75, -70, ..., 0
+FUTURE_OFFSETS = grid_offsets(FUTURE_TIMES_S, FPS)  # 5, 10, ..., 100
 PAST_FRAMES = -PAST_OFFSETS[0]  # 75
 FUTURE_FRAMES = FUTURE_OFFSETS[-1]  # 100
 TRAJECTORY_POINTS = 60  # a full trajectory: 0 ... 2.95 s at 20 Hz
@@ -50,8 +50,6 @@ HOP = 25  # frames between anchors: 35 points of overlap with a full 60-point tr
 MIN_OVERLAP = 10  # fewest shared points a hop's heading may be fitted from
 MIN_SPREAD_M2 = 0.25  # sum of squared overlap distances below which the car counts as standing still
 STILL_M = 0.5  # shortest stretch of path whose direction stands in for a standing car's heading
-
-Pose = tuple[float, float, float]  # x, y, yaw of a frame in the reference frame
 
 
 def usable_trajectory(record: Mapping[str, object]) -> np.ndarray | None:
@@ -89,18 +87,6 @@ def hop_yaw(traj_a: np.ndarray, traj_b: np.ndarray, d: int) -> float | None:
         if math.hypot(*step) >= STILL_M:
             return math.atan2(step[1], step[0])
     return 0.0
-
-
-def compose(pose: Pose, x: float, y: float, yaw: float = 0.0) -> Pose:
-    """``pose`` followed by the relative pose ``(x, y, yaw)`` given in ``pose``'s frame."""
-    px, py, pyaw = pose
-    c, s = math.cos(pyaw), math.sin(pyaw)
-    return px + c * x - s * y, py + s * x + c * y, pyaw + yaw
-
-
-def invert(x: float, y: float, yaw: float) -> Pose:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return -(c * x + s * y), s * x - c * y, -yaw
 
 
 def _near(target: int, lo: int, hi: int) -> Iterable[int]:

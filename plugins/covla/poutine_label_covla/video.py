@@ -32,7 +32,7 @@ from pathlib import Path
 import av
 from PIL import Image
 
-from poutine_label.images import Resize, apply_resize, open_image
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, Resize, apply_resize, open_image
 
 Wants = Mapping[int, Collection[Resize | None]]
 Kept = dict[int, dict[Resize | None, Image.Image]]
@@ -161,8 +161,11 @@ class VideoClip:
             pass
 
 
-def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> Kept:
-    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames.
+def read_archive(
+    path: Path, wants: Wants, kept: Kept | None = None, *, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> Kept:
+    """Mini's ``images/<scene>.tar.gz``, streamed once; returns the wanted frames (a PNG over
+    ``max_pixels``, the reader's pixel limit, is refused before it is decoded).
 
     The frames go into ``kept`` (a new dict when None) as they are read, so a caller that passes
     one still has those read before a :class:`MediaError` (a truncated or corrupt archive).
@@ -182,7 +185,7 @@ def read_archive(path: Path, wants: Wants, kept: Kept | None = None) -> Kept:
                 handle = archive.extractfile(member)
                 if handle is None:
                     continue
-                with open_image(handle.read()) as img:
+                with open_image(handle.read(), max_pixels=max_pixels) as img:
                     img.load()
                     kept[index] = {r: apply_resize(img, r) for r in roles}
     except (tarfile.TarError, EOFError, zlib.error, OSError, ValueError) as exc:
@@ -228,10 +231,11 @@ class ArchiveFrameImage:
     path: Path
     index: int
     ref: str
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
     def load(self, resize: Resize | None = None) -> Image.Image:
         try:
-            kept = read_archive(self.path, {self.index: (resize,)})
+            kept = read_archive(self.path, {self.index: (resize,)}, max_pixels=self.max_pixels)
         except MediaError as exc:
             raise OSError(f"{self.path}: {exc.reason}") from exc
         if self.index not in kept:

@@ -1,13 +1,11 @@
-"""CoVLA plugin parts without video: JSONL streams, trajectory chaining, the intent rule, projection."""
+"""CoVLA plugin parts without video: JSONL streams, trajectory chaining, projection (the intent rule
+is the core toolkit's: tests/test_reader_toolkit.py)."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 from poutine_label_covla.camera import calibration_from_record, overlay_pixels
-from poutine_label_covla.intent import derive_intent, final_heading
 from poutine_label_covla.jsonstream import flatten, iter_objects, read_frame_records, unwrap
 from poutine_label_covla.synthetic import (
     INTRINSIC,
@@ -162,43 +160,6 @@ def test_a_car_standing_still_keeps_its_heading():
     trajectories, clip = _clip(stop_and_go)
     assert hop_yaw(trajectories[60], trajectories[80], 20) == 0.0  # standing: no rotation measurable
     assert _max_error(trajectories, clip, range(75, N_FRAMES - 100, 5)) < CM
-
-
-# --------------------------------------------------------------------------------------------- intent
-def _arc(turn_rad: float, length_m: float = 40.0) -> np.ndarray:
-    """20 points at equal spacing along a circular arc turning ``turn_rad`` over ``length_m``."""
-    s = np.linspace(length_m / 20, length_m, 20)
-    if turn_rad == 0:
-        return np.stack([s, np.zeros_like(s)], axis=1)
-    radius = length_m / turn_rad
-    return np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], axis=1)
-
-
-def test_intent_rule_on_constructed_futures():
-    assert derive_intent(_arc(0.0)) == "GO_STRAIGHT"
-    assert derive_intent(_arc(math.pi / 2)) == "GO_LEFT"
-    assert derive_intent(_arc(-math.pi / 2)) == "GO_RIGHT"
-    assert derive_intent(_arc(0.25, 75.0)) == "GO_STRAIGHT"  # a 300 m bend at 15 m/s
-    assert derive_intent(_arc(0.4)) == "GO_LEFT" and derive_intent(_arc(-0.4)) == "GO_RIGHT"
-    assert derive_intent(_arc(1.2 * math.pi)) == "GO_LEFT"  # past a U-turn: unwrapped, not -0.8 pi
-    # a lane change 3.5 m to the left, ending parallel to the lane
-    x = np.linspace(2.5, 50.0, 20)
-    lane_change = np.stack([x, 1.75 * (1 - np.cos(np.pi * np.clip(x / 40.0, 0, 1)))], axis=1)
-    assert lane_change[-1, 1] == pytest.approx(3.5) and derive_intent(lane_change) == "GO_STRAIGHT"
-    assert derive_intent(np.zeros((20, 2))) == "GO_STRAIGHT"  # standing still
-    assert final_heading(np.zeros((20, 2))) is None
-
-
-def test_a_turn_that_stops_before_5_s_keeps_its_direction():
-    turn = _arc(math.pi / 2 * 20 / 12, 20.0)[:12]  # a quarter turn in 3 s
-    future = np.vstack([turn, np.repeat(turn[-1:], 8, axis=0)])  # stands still for the last 2 s
-    assert final_heading(future) == pytest.approx(math.pi / 2, abs=0.1)
-    assert derive_intent(future) == "GO_LEFT"
-
-
-def test_the_threshold_is_an_option():
-    assert derive_intent(_arc(0.3)) == "GO_STRAIGHT"
-    assert derive_intent(_arc(0.3), threshold_rad=0.2) == "GO_LEFT"
 
 
 # --------------------------------------------------------------------------------------------- projection

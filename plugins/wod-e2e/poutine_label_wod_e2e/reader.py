@@ -43,7 +43,7 @@ from collections import OrderedDict, defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 from PIL import Image
 from pydantic import Field
@@ -59,9 +59,10 @@ from poutine_label.frames import (
     ReaderIssue,
     View,
 )
-from poutine_label.images import Resize, decode_image_bytes
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, Resize, decode_image_bytes
 from poutine_label.plugins import Reader, ReaderOptions
 from poutine_label.plugins.options import PluginOptions
+from poutine_label.plugins.toolkit import Partition, stride_grid, stride_steps
 from poutine_label_wod_e2e.index import (
     SPLITS,
     DatasetIndex,
@@ -94,16 +95,6 @@ class WodE2EOptions(PluginOptions):
         True,
         description="also yield the frames with valid rater scores off the stride grid (val: the RFS frames)",
     )
-
-
-def frames_per_stride(stride_s: float) -> int:
-    steps = stride_s * FRAME_HZ
-    if not math.isfinite(steps) or steps < 1 or abs(steps - round(steps)) > 1e-6:
-        raise ConfigError(
-            f"--stride-s {stride_s}: WOD-E2E frames are 0.1 s apart; the stride must be a multiple of 0.1 s",
-            hint="for example --stride-s 1.0 (the paper's 1 Hz)",
-        )
-    return round(steps)
 
 
 def _where(entry: IndexEntry | IndexProblem) -> tuple[str, str]:
@@ -140,8 +131,9 @@ class _Grouped(NamedTuple):
 class RecordCache:
     """A few parsed records, least recently used first out; a miss re-reads the record (CRC checked)."""
 
-    def __init__(self, capacity: int = 6) -> None:
+    def __init__(self, capacity: int = 6, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> None:
         self.capacity = capacity
+        self.max_pixels = max_pixels  # the reader's pixel limit, for every image of these records
         self._records: OrderedDict[tuple[str, int], ParsedRecord] = OrderedDict()
         self.reads = 0  # records read from disk (the benchmark and tests look at it)
 
@@ -164,7 +156,7 @@ class RecordCache:
                 offset, f"the record is {header.length} bytes, the index says {length} (stale index)"
             )
         try:
-            record = parse_record(data)
+            record = parse_record(data, self.max_pixels)
         except ValueError as exc:
             raise RecordError(offset, str(exc), length=header.length) from None
         if name is not None and record.name != name:
@@ -193,7 +185,7 @@ class WodImage:
         data = record.images.get(self.camera)
         if data is None:
             raise RecordError(self.offset, f"no {self.camera} image in the record")
-        return decode_image_bytes(data, resize)
+        return decode_image_bytes(data, resize, max_pixels=self.cache.max_pixels)
 
 
 def image_ref(shard_name: str, offset: int, camera: str) -> str:
@@ -201,7 +193,7 @@ def image_ref(shard_name: str, offset: int, camera: str) -> str:
 
 
 # ------------------------------------------------------------------------------- the reader
-class WodE2EReader(Reader):
+class WodE2EReader(Reader[WodE2EOptions]):
     dataset_id = DATASET
     native_stride_s = 1.0 / FRAME_HZ
     annotation_splits = (
@@ -209,20 +201,19 @@ class WodE2EReader(Reader):
     )  # the paper captions WOD-E2E (train); val's rated frames are GRPO prompts
     sft_fraction = 0.2  # the paper: 20 % of WOD-E2E frames
     rated_trajectories = True  # val's frames carry the raters' scored trajectories (score, export grpo)
-    Options = WodE2EOptions
     description = "Waymo Open Dataset vision-based E2E driving: TFRecord shards as downloaded (no TensorFlow)"
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         super().__init__(root, options)
         self.dataset = DATASET
-        self.step = frames_per_stride(self.options.stride_s)
-        self.rated_frames = cast(WodE2EOptions, self.settings).rated_frames
+        self.step = stride_steps(self.options.stride_s, FRAME_HZ, "WOD-E2E")
+        self.rated_frames = self.settings.rated_frames
         self.training = self.options.purpose == "training"
         # annotation: 8 cameras at t = -1.0, -0.5, 0 s; training: the 3 front cameras at t = 0
         self.window = TRAINING_WINDOW if self.training else WINDOW
         self.cameras = TRAINING_CAMERAS if self.training else CAMERAS
         self.cache_dir = default_cache_dir(self.options.cache_dir)
-        self.records = RecordCache()
+        self.records = RecordCache(max_pixels=self.max_image_pixels)
         self.index_stats = IndexStats()
         self._clusters: dict[str, str] | None = None
         # (split, the folder's shards) -> its index grouped: see _grouped
@@ -287,31 +278,21 @@ class WodE2EReader(Reader):
     def iter_frames(
         self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
-        wanted = None if scenarios is None else set(scenarios)
+        part = Partition.of(scenarios)
         problems, sequences, duplicates = self._grouped(split)
         clusters, cluster_issue = self._cluster_map()
-        if cluster_issue is not None and not wanted:
+        if cluster_issue is not None and part.owns_unscoped_issues:
             yield cluster_issue
+        # an issue goes with the sequence it names when that sequence is listed, else with ``()``
         listed = {seq_id for seqs in sequences.values() for seq_id in seqs}
-
-        def ours(issue: ReaderIssue) -> bool:
-            """An issue goes with the sequence it names when that sequence is listed, else with ``()``."""
-            if wanted is None:
-                return True
-            try:
-                seq_id = FrameKey.parse(issue.key).scenario_id if issue.key else None
-            except ValueError:
-                seq_id = None
-            return seq_id in wanted if seq_id in listed else not wanted
-
         for split_name in SPLITS:
             for p in sorted((p for p in problems if p.shard.split == split_name), key=_shard_order):
                 issue = ReaderIssue(*_where(p), p.reason, key=self._key_hint(split_name, p.name))
-                if ours(issue):
+                if part.reports(issue, listed):
                     yield issue
-            yield from (d for d in duplicates[split_name] if ours(d))
+            yield from (d for d in duplicates[split_name] if part.reports(d, listed))
             for seq_id, frames in sorted(sequences[split_name].items()):
-                if wanted is not None and seq_id not in wanted:
+                if not part.reads(seq_id):
                     continue
                 yield from self._sequence(split_name, seq_id, frames, clusters.get(seq_id))
 
@@ -348,8 +329,7 @@ class WodE2EReader(Reader):
         native 0.1 s stride, every frame of the sequence); rated frames are not added.
         """
         present = sorted(frames)
-        first = present[0] - self.window[0][1]
-        targets = set(range(first, present[-1] + 1, self.step))
+        targets = set(stride_grid(present[0] - self.window[0][1], present[-1], self.step))
         if self.rated_frames and not self.training:
             targets |= {i for i, e in frames.items() if e.has_preference}
         return sorted(targets)
@@ -471,6 +451,7 @@ class WodE2EReader(Reader):
             calibrations=calibrations,
             extras=extras,
             origin=_where(entry),
+            max_image_pixels=self.max_image_pixels,
         )
 
     # ---------------------------------------------------------------- refs

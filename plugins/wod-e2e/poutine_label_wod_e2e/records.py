@@ -24,7 +24,7 @@ from google.protobuf.message import DecodeError
 
 from poutine_label.frames import CameraCalibration
 from poutine_label.geometry import WaymoCamera
-from poutine_label.images import open_image
+from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, open_image
 from poutine_label_wod_e2e import proto
 from poutine_label_wod_e2e.tfrecord import RecordError, RecordHeader, pread_exact, read_data
 
@@ -228,6 +228,7 @@ class ParsedRecord:
     future: States
     intent: int
     preference: tuple[States, ...]
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS  # the reader's limit, for an image Pillow must size
     _sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
 
     @property
@@ -241,7 +242,7 @@ class ParsedRecord:
             size = jpeg_size(data)
             if size is None:  # not a baseline/progressive JPEG header we can read: ask Pillow
                 try:
-                    with open_image(data) as img:
+                    with open_image(data, max_pixels=self.max_pixels) as img:
                         size = img.size
                 except (OSError, ValueError) as exc:
                     raise ValueError(f"{camera} image is not a readable JPEG ({exc})") from None
@@ -299,8 +300,9 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def parse_record(data: bytes) -> ParsedRecord:
-    """Parse a CRC-checked record; raises ValueError when it is not an ``E2EDFrame``."""
+def parse_record(data: bytes, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> ParsedRecord:
+    """Parse a CRC-checked record; raises ValueError when it is not an ``E2EDFrame``. ``max_pixels``
+    is the reader's pixel limit for its images."""
     msg = _parse(data)
     name = _check_frame(msg)
     images: dict[str, bytes] = {}
@@ -325,6 +327,7 @@ def parse_record(data: bytes) -> ParsedRecord:
         future=States.of(msg.future_states),
         intent=int(msg.intent),
         preference=tuple(States.of(p) for p in msg.preference_trajectories),
+        max_pixels=max_pixels,
     )
 
 

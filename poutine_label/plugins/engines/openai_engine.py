@@ -379,13 +379,11 @@ class _SlotPool:
 
 
 # ----------------------------------------------------------------------------------------- engine
-class OpenAIEngine(AsyncEngine, Engine):
+class OpenAIEngine(AsyncEngine, Engine[OpenAIOptions]):
     """Chat completions over HTTP against one or more OpenAI-compatible endpoints, one coroutine
     per request (``generate(chunk)`` comes from :class:`~poutine_label.plugins.AsyncEngine`)."""
 
     description: ClassVar[str] = "OpenAI-compatible endpoints (vllm serve replicas): concurrency, retries"
-    Options: ClassVar[type[PluginOptions]] = OpenAIOptions
-    options: OpenAIOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (OpenAIOptions)

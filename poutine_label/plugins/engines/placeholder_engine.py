@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any
 
 from pydantic import Field
 
@@ -84,12 +84,10 @@ def placeholder_answer(
     }
 
 
-class PlaceholderEngine(Engine):
+class PlaceholderEngine(Engine[PlaceholderOptions]):
     """Deterministic, schema-valid answers without a model; see the module docstring."""
 
     description = "model-free placeholder answers, deterministic per request (reader smoke tests, no GPU)"
-    Options: ClassVar[type[PluginOptions]] = PlaceholderOptions
-    options: PlaceholderOptions
 
     def generate(self, requests: Sequence[GenerationRequest]) -> list[GenerationResult]:
         results = []

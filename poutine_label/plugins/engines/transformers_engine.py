@@ -75,9 +75,7 @@ class TransformersOptions(PluginOptions):
     @classmethod
     def parse(cls, options: dict[str, Any]) -> TransformersOptions:
         """Coerce CLI strings (a bad option is a :class:`ConfigError` naming it)."""
-        parsed = TransformersEngine.parse_options(dict(options))
-        assert isinstance(parsed, TransformersOptions)
-        return parsed
+        return TransformersEngine.parse_options(dict(options))
 
     @model_validator(mode="after")
     def _pixel_bounds(self) -> TransformersOptions:
@@ -106,12 +104,10 @@ def _adapt_messages(messages: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
     return out
 
 
-class TransformersEngine(Engine):
+class TransformersEngine(Engine[TransformersOptions]):
     """Hugging Face transformers in this process, with xgrammar JSON-schema constrained decoding."""
 
     description: ClassVar[str] = "in-process transformers: small models on CPU or one GPU, xgrammar JSON"
-    Options: ClassVar[type[PluginOptions]] = TransformersOptions
-    options: TransformersOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (TransformersOptions)

@@ -220,9 +220,7 @@ class VllmOptions(PluginOptions):
     @classmethod
     def parse(cls, options: Mapping[str, Any]) -> VllmOptions:
         """Coerce CLI strings, apply the preset, let explicit options override it."""
-        parsed = VllmEngine.parse_options(dict(options))
-        assert isinstance(parsed, VllmOptions)
-        return parsed
+        return VllmEngine.parse_options(dict(options))
 
     @model_validator(mode="before")
     @classmethod
@@ -564,14 +562,12 @@ async def render_chat(api: VllmApi, llm: Any, conversation: list[dict[str, Any]]
 VLLM_DEFAULT_MAX_NUM_SEQS = 256
 
 
-class VllmEngine(AsyncEngine, Engine):
+class VllmEngine(AsyncEngine, Engine[VllmOptions]):
     """vLLM in this process: ``AsyncLLM`` with PIL images and JSON-schema structured outputs, streamed."""
 
     description: ClassVar[str] = (
         "vLLM (GPU): one long-lived AsyncLLM, requests streamed, chat rendering, compact schema JSON"
     )
-    Options: ClassVar[type[PluginOptions]] = VllmOptions
-    options: VllmOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (VllmOptions)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -64,7 +64,8 @@ from poutine_label.frames import (
 from poutine_label.geometry import camera_from_json
 from poutine_label.images import FileImage, open_image
 from poutine_label.plugins import Reader
-from poutine_label.plugins.options import NoOptions, PluginOptions
+from poutine_label.plugins.options import NoOptions
+from poutine_label.plugins.toolkit import Partition
 
 FRAMES_FILE = "frames.jsonl"
 META_FILE = "dataset.json"
@@ -116,11 +117,10 @@ class FrameRecord(_Record):
     calibrations: dict[KeyPart, CalibrationRecord] = {}
 
 
-class FramesJsonlReader(Reader):
+# Everything a dataset says about itself is in dataset.json and the records: no --reader-opt.
+class FramesJsonlReader(Reader[NoOptions]):
     dataset_id = "frames_jsonl"
     description = "Your own data: frames.jsonl plus image files (documented layout)"
-    # Everything a dataset says about itself is in dataset.json and the records: no --reader-opt.
-    Options: ClassVar[type[PluginOptions]] = NoOptions
 
     def __init__(self, root: Path, options: Any = None) -> None:
         super().__init__(root, options)
@@ -187,15 +187,15 @@ class FramesJsonlReader(Reader):
     def iter_frames(
         self, split: str | None = None, scenarios: Sequence[str] | None = None
     ) -> Iterator[FrameOrIssue]:
-        wanted = None if scenarios is None else set(scenarios)
+        part = Partition.of(scenarios)
         for lineno, rec in self._records():
             if isinstance(rec, ReaderIssue):  # a line with no readable scenario: the file's issue
-                if not wanted:
+                if part.owns_unscoped_issues:
                     yield rec
                 continue
             if split is not None and rec.get("split") != split:
                 continue
-            if wanted is not None and _scenario_name(rec) not in wanted:
+            if not part.reads(_scenario_name(rec)):
                 continue  # another partition's record: its images are not even looked at
             try:
                 yield self._frame(FrameRecord.model_validate(rec), lineno)
@@ -237,13 +237,14 @@ class FramesJsonlReader(Reader):
             preference=preference,
             calibrations=calibrations,
             origin=(str(self.frames_path), f"line {lineno}"),
+            max_image_pixels=self.max_image_pixels,
         )
 
     def _view(self, spec: ViewRecord) -> View:
         source = self.resolve_image(spec.path)
         # The header is read even when the record gives a size: a declared size must not let an
         # oversized image reach the decoder, and a wrong one would mis-size the prompt.
-        with open_image(source.path) as img:
+        with open_image(source.path, max_pixels=self.max_image_pixels) as img:
             width, height = img.size
         if (spec.width is not None and spec.width != width) or (
             spec.height is not None and spec.height != height
@@ -259,7 +260,7 @@ class FramesJsonlReader(Reader):
             raise ValueError(f"image path {ref!r} leaves the dataset folder")
         if not path.is_file():
             raise FileNotFoundError(f"image {ref!r} not found under {self.root}")
-        return FileImage(path, ref)
+        return FileImage(path, ref, self.max_image_pixels)
 
 
 def _scenario_name(rec: dict[str, Any]) -> str:
