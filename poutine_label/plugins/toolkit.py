@@ -223,10 +223,6 @@ class Partition:
     def of(cls, scenarios: Iterable[str] | None) -> Partition:
         return cls(None if scenarios is None else frozenset(scenarios))
 
-    @property
-    def whole(self) -> bool:
-        return self.wanted is None
-
     def reads(self, scenario_id: str) -> bool:
         """Whether this call reads ``scenario_id`` (another partition's is skipped unread)."""
         return self.wanted is None or scenario_id in self.wanted
