@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_plugin_guide import _blocks, _dataset
+from test_plugin_guide import GUIDE_KEYS, _blocks, _dataset
 from test_plugins import _core_metadata
 
 from poutine_label.answers import validate_answer
@@ -201,7 +201,7 @@ def test_a_new_reader_stores_captions_with_the_core_alone_and_the_placeholder_en
         "SELECT frame_key, explanation, answer_json, model, model_revision FROM captions ORDER BY frame_key"
     )
     rows = con.sql(query).fetchall()
-    assert [row[0] for row in rows] == [f"my_fleet/train/drive-1/{i}" for i in range(3)]
+    assert [row[0] for row in rows] == GUIDE_KEYS
     for _, explanation, answer, model, revision in rows:
         assert explanation == PLACEHOLDER_EXPLANATION and validate_answer(answer).ok
         assert (model, revision) == ("placeholder", "placeholder")  # the caption names what answered

@@ -4,6 +4,7 @@ real entry points, run through ``poutine-label run``, and its bad record becomes
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -48,27 +49,60 @@ def guide_plugins(tmp_path):
     uninstall(site)
 
 
-def _dataset(root: Path) -> Path:
-    root.mkdir()
-    past = [[-3.75 * 8 + i * 2.0, 0.0] for i in range(16)]
-    past[-1] = [0.0, 0.0]
-    future = [[(i + 1) * 2.0, 0.0] for i in range(20)]
-    records = []
-    for index in range(3):
-        Image.new("RGB", (320, 200), (index * 40, 90, 120)).save(root / f"img{index}.jpg")
-        records.append(
-            {
-                "scenario": "drive-1",
-                "index": index,
-                "image": f"img{index}.jpg",
-                "speed": 8.0,
-                "past": past,
-                "future": future,
-            }
-        )
-    records.append({**records[0], "index": 9, "speed": "fast"})  # bad: a speed that is not a number
-    (root / "frames.json").write_text(json.dumps(records), encoding="utf-8")
+# The guide's frames: drive-1 (120 log frames at 10 Hz) has 3.75 s of past and 5 s of future at
+# frames 40, 50 and 60 (1 s stride from frame 0); drive-2 (100 log frames) at frame 40 only, whose
+# speed is not a number (one issue).
+GUIDE_KEYS = [f"my_fleet/train/drive-1/{t}" for t in (40, 50, 60)]
+
+
+def _dataset(root: Path, folder: str = "drives") -> Path:
+    drives = root / folder
+    drives.mkdir(parents=True)
+    for drive, frames in (("drive-1", 120), ("drive-2", 100)):
+        images = []
+        for t in range(frames):
+            image = f"images/{drive}/{t:04d}.jpg"
+            (root / image).parent.mkdir(parents=True, exist_ok=True)
+            Image.new("RGB", (64, 40), (t * 2 % 256, 90, 120)).save(root / image)
+            images.append(image)
+        # 8 m/s north-east, then a left turn: world poses (x, y, yaw counter-clockwise)
+        poses, x, y, yaw = [], 100.0, 50.0, math.pi / 4
+        for t in range(frames):
+            poses.append([x, y, yaw])
+            yaw += 0.03 if t >= 95 else 0.0
+            x, y = x + 0.8 * math.cos(yaw), y + 0.8 * math.sin(yaw)
+        speed: list[object] = [8.0] * frames
+        if drive == "drive-2":
+            speed[40] = "fast"  # bad: a speed that is not a number
+        log = {"poses": poses, "speed": speed, "images": images}
+        (drives / f"{drive}.json").write_text(json.dumps(log), encoding="utf-8")
     return root
+
+
+def test_the_guides_reader_resamples_the_log_in_the_ego_frame(guide_plugins, tmp_path):
+    from poutine_label.frames import Frame, ReaderIssue
+    from poutine_label.plugins import ReaderOptions, open_reader
+
+    root = _dataset(tmp_path / "data")
+    items = list(open_reader("my-fleet", root).iter_frames())
+    frames = [i for i in items if isinstance(i, Frame)]
+    assert [str(f.key) for f in frames] == GUIDE_KEYS
+    issues = [i for i in items if isinstance(i, ReaderIssue)]
+    assert len(issues) == 1 and issues[0].record == "frame 40" and "speed_mps" in issues[0].reason
+    straight = frames[0]  # frame 40: 8 m/s straight ahead for the whole 3.75 s past and 5 s future
+    assert straight.past_xy[:, 0] == pytest.approx([-8.0 * (3.75 - 0.25 * i) for i in range(16)])
+    assert straight.future_xy[:, 0] == pytest.approx([8.0 * 0.25 * (i + 1) for i in range(20)])
+    assert abs(straight.past_xy[:, 1]).max() < 1e-9 and straight.intent == "GO_STRAIGHT"
+    assert [v.t_s for v in straight.view_order()] == [-1.0, -0.5, 0.0]
+    assert [v.source.ref for v in straight.view_order()] == [
+        f"images/drive-1/{t:04d}.jpg" for t in (30, 35, 40)
+    ]
+    assert frames[2].intent == "GO_LEFT"  # frame 60: the turn ahead
+    # training frames: every log frame (the stride export sft asks), the current image only
+    training = open_reader("my-fleet", root, ReaderOptions(stride_s=0.1, purpose="training"))
+    frames = [f for f in training.iter_frames(scenarios=["drive-1"]) if isinstance(f, Frame)]
+    assert [f.key.frame_index for f in frames] == list(range(38, 70))
+    assert {len(f.views) for f in frames} == {1}
 
 
 @pytest.mark.parametrize("engine", ["my-server", "my-streaming"])
@@ -81,9 +115,9 @@ def test_the_guides_reader_and_engines_run_through_the_cli(guide_plugins, engine
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert (report["captions"], report["bad_input"], report["status"]) == (3, 1, "completed")
-    assert "frames.json [record 3]" in report["issues"][0] and "speed_mps" in report["issues"][0]
+    assert "drive-2.json [frame 40]" in report["issues"][0] and "speed_mps" in report["issues"][0]
     keys = {r[0] for r in CaptionStore.open(store).connect().sql("SELECT frame_key FROM captions").fetchall()}
-    assert keys == {f"my_fleet/train/drive-1/{i}" for i in range(3)}
+    assert keys == set(GUIDE_KEYS)
 
 
 def test_the_guides_plugins_pass_the_contract_kit(guide_plugins, tmp_path):
@@ -91,7 +125,7 @@ def test_the_guides_plugins_pass_the_contract_kit(guide_plugins, tmp_path):
     from poutine_label.testing import check_engine, check_reader
 
     report = check_reader("my-fleet", _dataset(tmp_path / "data"))
-    assert (report.frames, report.issues, report.scenarios) == (3, 1, None)
+    assert (report.frames, report.issues, report.scenarios) == (3, 1, 2)
     for name in ("my-server", "my-streaming"):
         engine = get_engine(name)(EngineConfig("m"))
         try:
@@ -119,8 +153,7 @@ def test_the_contract_kit_catches_a_reader_that_breaks_the_partition_rule(guide_
 
 
 def test_the_guides_options_are_converted_and_refused_by_the_core(guide_plugins, tmp_path, runner):
-    root = _dataset(tmp_path / "data")
-    (root / "frames.json").rename(root / "other.json")
+    root = _dataset(tmp_path / "data", folder="logs")
     store = tmp_path / "store"
 
     def run(engine: str, *opts: str):
@@ -133,7 +166,7 @@ def test_the_guides_options_are_converted_and_refused_by_the_core(guide_plugins,
             "--format",
             "json",
             "--reader-opt",
-            "frames_file=other.json",
+            "drives_dir=logs",
         ]
         return runner.invoke(app, [*args, *opts])
 
