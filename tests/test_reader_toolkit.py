@@ -7,9 +7,11 @@ import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from poutine_label.errors import ConfigError
-from poutine_label.frames import ReaderIssue
+from poutine_label.frames import Frame, FrameKey, ReaderIssue, View
+from poutine_label.images import DecodedImage
 from poutine_label.plugins import Engine, EngineConfig, PluginOptions, Reader, ReaderOptions
 from poutine_label.plugins.options import NoOptions
 from poutine_label.plugins.toolkit import (
@@ -208,3 +210,37 @@ def test_options_that_contradict_the_generic_argument_are_refused():
 
         class _Wrong(Reader[_Opts]):
             Options = NoOptions
+
+
+# --------------------------------------------------------------------------------------------- pixel limit
+class _Forgetful(Reader[NoOptions]):
+    """Builds its frame without passing its pixel limit (a reader written before the limit was passed)."""
+
+    dataset_id = "forgetful"
+
+    def splits(self):
+        return ["train"]
+
+    def iter_frames(self, split=None, scenarios=None):
+        source = DecodedImage(Image.new("RGB", (1000, 1000)), "front.png")
+        yield Frame(
+            key=FrameKey(self.dataset_id, "train", "s", 0),
+            views=(View("FRONT", 0.0, 1000, 1000, source),),
+            past_xy=np.zeros((16, 2)),
+            future_xy=None,
+            intent="UNKNOWN",
+            speed_mps=0.0,
+            front_camera="FRONT",
+            origin=("log.json", "frame 0"),
+        )
+
+
+def test_a_frame_keeps_its_readers_limit_even_when_the_reader_forgets_it(tmp_path):
+    (frame,) = _Forgetful(tmp_path).iter_frames()
+    assert isinstance(frame, Frame) and frame.max_image_pixels == ReaderOptions().max_image_pixels
+    larger = _Forgetful(tmp_path, ReaderOptions(max_image_pixels=2_000_000))
+    (frame,) = larger.iter_frames()
+    assert isinstance(frame, Frame) and frame.max_image_pixels == 2_000_000
+    (issue,) = _Forgetful(tmp_path, ReaderOptions(max_image_pixels=500_000)).iter_frames()
+    assert isinstance(issue, ReaderIssue) and (issue.file, issue.record) == ("log.json", "frame 0")
+    assert "1000 x 1000 px = 1,000,000 px, over the limit of 500,000 px" in issue.reason

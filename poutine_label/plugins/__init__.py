@@ -25,10 +25,11 @@ them themselves).
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import metadata
@@ -36,7 +37,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Generic, Literal, TypeVar, cast, get_args, get_origin
 
 from poutine_label.errors import PluginError
-from poutine_label.frames import FrameOrIssue, ImageSource
+from poutine_label.frames import Frame, FrameOrIssue, ImageSource, ReaderIssue, validate_frame
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy
 from poutine_label.plugins.generation import GenerationRequest as GenerationRequest
 from poutine_label.plugins.generation import GenerationResult as GenerationResult
@@ -134,7 +135,10 @@ class Reader(ABC, Generic[OptionsT]):
     The reader's pixel limit is ``self.max_image_pixels`` (``ReaderOptions.max_image_pixels``):
     pass it to ``images.open_image(..., max_pixels=...)``, to the image sources that decode
     (``FileImage(..., max_pixels=...)``) and to each ``Frame(max_image_pixels=...)``; nothing in
-    the process holds a limit, so two readers with different ones each keep theirs.
+    the process holds a limit, so two readers with different ones each keep theirs. A frame that
+    comes out of ``iter_frames`` with another limit than its reader's is checked again against the
+    reader's (and becomes a ``ReaderIssue`` if a view is over it), so a reader that forgets to pass
+    it still keeps the user's limit.
     """
 
     dataset_id: ClassVar[str]
@@ -160,6 +164,8 @@ class Reader(ABC, Generic[OptionsT]):
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         _declare_options(cls, Reader)
+        if "iter_frames" in cls.__dict__:
+            setattr(cls, "iter_frames", _at_the_readers_limit(cls.__dict__["iter_frames"]))  # noqa: B010
 
     def __init__(self, root: Path, options: ReaderOptions | None = None) -> None:
         self.root = Path(root)
@@ -226,6 +232,27 @@ class Reader(ABC, Generic[OptionsT]):
         return the ``--root`` to read it from (``poutine-label demo`` writes one per installed
         reader), or None (the default) when the reader ships no generator."""
         return None
+
+
+def _at_the_readers_limit(
+    iter_frames: Callable[..., Iterator[FrameOrIssue]],
+) -> Callable[..., Iterator[FrameOrIssue]]:
+    """``iter_frames`` whose frames all carry their reader's pixel limit (see :class:`Reader`)."""
+
+    @functools.wraps(iter_frames)
+    def frames(self: Reader[Any], *args: Any, **kwargs: Any) -> Iterator[FrameOrIssue]:
+        limit = self.max_image_pixels
+        for item in iter_frames(self, *args, **kwargs):
+            if isinstance(item, Frame) and item.max_image_pixels != limit:
+                try:
+                    validate_frame(item, limit)
+                except ValueError as exc:
+                    yield ReaderIssue(*item.where(), str(exc), key=str(item.key))
+                    continue
+                item.max_image_pixels = limit
+            yield item
+
+    return frames
 
 
 # --------------------------------------------------------------------------------------------- engines
