@@ -46,6 +46,9 @@ DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
 # A frame key's dataset, split and scenario id (``frames.FrameKey`` checks both on construction).
 KEY_PATTERN = r"^[A-Za-z0-9_.\-]+$"
 MAX_KEY_PART_CHARS = 200
+# The 4 Hz trajectories: 16 past points (t = -3.75 ... 0 s) and 20 future ones (0.25 ... 5.0 s).
+PAST_STEPS = 16
+FUTURE_STEPS = 20
 IntentName = Literal["UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT"]
 INTENTS: tuple[str, ...] = get_args(IntentName)
 
@@ -93,6 +96,8 @@ Number = Annotated[float, Field(strict=True, allow_inf_nan=False), Arrow(pa.floa
 # An [x, y] point: Arrow's fixed-size list of two float64.
 Point = Annotated[tuple[Metres, Metres], Arrow(pa.list_(pa.float64(), 2))]
 Trajectory = Annotated[list[Point], Field(min_length=1, max_length=1_000)]
+PastPoints = Annotated[list[Point], Field(min_length=PAST_STEPS, max_length=PAST_STEPS)]
+FuturePoints = Annotated[list[Point], Field(min_length=FUTURE_STEPS, max_length=FUTURE_STEPS)]
 Intent = Annotated[IntentName, Arrow(pa.string())]
 
 
@@ -132,8 +137,8 @@ class FrameValues(_Strict):
     speed_mps: Speed
     accel_mps2: Accel | None
     category: Text | None
-    past: Annotated[list[Point], Field(min_length=16, max_length=16)]
-    future: Annotated[list[Point], Field(min_length=20, max_length=20)] | None
+    past: PastPoints
+    future: FuturePoints | None
     preference: list[PreferenceColumns]
     front_camera: Text
 

@@ -28,7 +28,9 @@ import numpy as np
 
 from poutine_label.columns import (
     DEFAULT_MAX_IMAGE_PIXELS,
+    FUTURE_STEPS,
     INTENTS,
+    PAST_STEPS,
     check_key,
     check_motion,
     validate_frame_values,
@@ -40,8 +42,6 @@ if TYPE_CHECKING:
     from poutine_label.geometry import CameraModel
     from poutine_label.images import Resize
 
-PAST_STEPS = 16
-FUTURE_STEPS = 20
 TRAJECTORY_HZ = 4.0
 PAST_TIMES_S: tuple[float, ...] = tuple(-(PAST_STEPS - 1 - i) / TRAJECTORY_HZ for i in range(PAST_STEPS))
 FUTURE_TIMES_S: tuple[float, ...] = tuple((i + 1) / TRAJECTORY_HZ for i in range(FUTURE_STEPS))

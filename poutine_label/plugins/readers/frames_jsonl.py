@@ -40,10 +40,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from poutine_label.columns import (
     Accel,
+    FuturePoints,
     Index,
     Intent,
     KeyPart,
     Matrix,
+    PastPoints,
     Pixels,
     Point,
     Score,
@@ -108,8 +110,8 @@ class FrameRecord(_Record):
     speed_mps: Speed
     accel_mps2: Accel | None = None
     category: Text | None = None
-    past: Annotated[list[Point], Field(min_length=16, max_length=16)]
-    future: Annotated[list[Point], Field(min_length=20, max_length=20)] | None = None
+    past: PastPoints
+    future: FuturePoints | None = None
     preference: list[PreferenceRecord] = []
     front_camera: KeyPart | None = None
     prompt_variant: KeyPart | None = None
