@@ -38,9 +38,17 @@ MAX_ACCEL_MPS2 = 100.0
 MAX_WINDOW_S = 60.0  # image times relative to the frame
 MAX_SIDE_PX = 65_535
 MAX_TEXT_CHARS = 10_000
+# The largest image (width x height) a reader or decoder accepts by default: bigger is a
+# decompression bomb or a wrong header, refused with a named reason. A reader holds its own limit
+# (``ReaderOptions.max_image_pixels``, ``--max-image-pixels``) and passes it: no process-wide one.
+# 8K video is 33 MP.
+DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
 # A frame key's dataset, split and scenario id (``frames.FrameKey`` checks both on construction).
 KEY_PATTERN = r"^[A-Za-z0-9_.\-]+$"
 MAX_KEY_PART_CHARS = 200
+# The 4 Hz trajectories: 16 past points (t = -3.75 ... 0 s) and 20 future ones (0.25 ... 5.0 s).
+PAST_STEPS = 16
+FUTURE_STEPS = 20
 IntentName = Literal["UNKNOWN", "GO_STRAIGHT", "GO_LEFT", "GO_RIGHT"]
 INTENTS: tuple[str, ...] = get_args(IntentName)
 
@@ -88,6 +96,8 @@ Number = Annotated[float, Field(strict=True, allow_inf_nan=False), Arrow(pa.floa
 # An [x, y] point: Arrow's fixed-size list of two float64.
 Point = Annotated[tuple[Metres, Metres], Arrow(pa.list_(pa.float64(), 2))]
 Trajectory = Annotated[list[Point], Field(min_length=1, max_length=1_000)]
+PastPoints = Annotated[list[Point], Field(min_length=PAST_STEPS, max_length=PAST_STEPS)]
+FuturePoints = Annotated[list[Point], Field(min_length=FUTURE_STEPS, max_length=FUTURE_STEPS)]
 Intent = Annotated[IntentName, Arrow(pa.string())]
 
 
@@ -127,8 +137,8 @@ class FrameValues(_Strict):
     speed_mps: Speed
     accel_mps2: Accel | None
     category: Text | None
-    past: Annotated[list[Point], Field(min_length=16, max_length=16)]
-    future: Annotated[list[Point], Field(min_length=20, max_length=20)] | None
+    past: PastPoints
+    future: FuturePoints | None
     preference: list[PreferenceColumns]
     front_camera: Text
 
@@ -165,6 +175,29 @@ class CalibrationValues(_Strict):
 # ---------------------------------------------------------------------------------- validation
 class InvalidValue(ValueError):
     """A value that cannot be stored or shown to a model; the message names the field and the reason."""
+
+
+_KEY_PART = TypeAdapter(KeyPart)
+_INDEX = TypeAdapter(Index)
+
+
+def check_key(dataset: Any, split: Any, scenario_id: Any, frame_index: Any) -> None:
+    """Raise :class:`InvalidValue` unless the parts of a frame key fit the store's key columns
+    (``frames.FrameKey`` checks itself with this on construction: one rule for both)."""
+    for name, value in (("dataset", dataset), ("split", split), ("scenario_id", scenario_id)):
+        try:
+            _KEY_PART.validate_python(value)
+        except ValidationError:
+            raise InvalidValue(
+                f"FrameKey.{name} must match [A-Za-z0-9_.-]+ (at most {MAX_KEY_PART_CHARS} characters),"
+                f" got {repr(value)[:100]}"
+            ) from None
+    try:
+        _INDEX.validate_python(frame_index)
+    except ValidationError:
+        raise InvalidValue(
+            f"FrameKey.frame_index must be an int in [0, {INT32_MAX}], got {frame_index!r}"
+        ) from None
 
 
 def describe(exc: ValidationError, limit: int = 3) -> str:
