@@ -242,3 +242,32 @@ def test_the_core_imports_no_plugin_package():
                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
                 )
                 assert not any(n.split(".")[0] in plugin_names for n in names), f"{path} imports {names}"
+
+
+MAX_FUNCTION_LINES = 100
+
+
+def long_functions(paths: list[Path], limit: int = MAX_FUNCTION_LINES) -> list[str]:
+    """``file:line name (N lines)`` for each function or method of ``paths`` longer than ``limit``
+    lines (its decorators excluded, its docstring included)."""
+    found = []
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                if lines > limit:
+                    found.append(f"{path}:{node.lineno} {node.name} ({lines} lines)")
+    return found
+
+
+def test_the_length_check_sees_a_long_function(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    (tmp_path / "long.py").write_text(f"def short():\n    pass\n\n\nclass C:\n    def long(self):\n{body}\n")
+    assert [line.split(" ", 1)[1] for line in long_functions([tmp_path / "long.py"])] == [
+        f"long ({MAX_FUNCTION_LINES + 1} lines)"
+    ]
+
+
+def test_no_function_of_the_core_or_the_plugins_exceeds_100_lines():
+    paths = [*ROOT.rglob("*.py"), *(p for package in PLUGIN_PACKAGES for p in package.rglob("*.py"))]
+    assert long_functions(paths) == []
