@@ -261,7 +261,7 @@ def long_functions(paths: list[Path], limit: int = MAX_FUNCTION_LINES) -> list[s
 
 
 def test_the_length_check_sees_a_long_function(tmp_path):
-    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    body = "\n".join(f"        x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
     (tmp_path / "long.py").write_text(f"def short():\n    pass\n\n\nclass C:\n    def long(self):\n{body}\n")
     assert [line.split(" ", 1)[1] for line in long_functions([tmp_path / "long.py"])] == [
         f"long ({MAX_FUNCTION_LINES + 1} lines)"
