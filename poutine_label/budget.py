@@ -2,7 +2,9 @@
 
 The text count renders the chat exactly as the model's chat template would (one
 ``<|image_pad|>`` per image), tokenizes it, and swaps each placeholder for the image's real token
-count. Without a tokenizer only the image tokens are known.
+count. Without a tokenizer (no ``--model``, or one that is not available here) the text is
+counted as its UTF-8 bytes plus Qwen's chat-template tokens: an upper bound for any byte-level
+BPE tokenizer (each token covers at least one byte), labelled as such.
 
 ``token_budget`` is ``poutine-label run --dry-run``: every prompt of a dataset rendered without an
 engine (and without decoding images), with totals and a GPU-hours estimate for a throughput the
@@ -15,22 +17,75 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from poutine_label.errors import MissingExtraError
+from poutine_label.chat import ChatMessage
+from poutine_label.errors import ConfigError, MissingExtraError, ModelUnavailableError
 from poutine_label.frames import ReaderIssue
 from poutine_label.images import ImagePolicy
+from poutine_label.plugins.engines.common import model_unavailable, require_model
 from poutine_label.prompts import PreparedPrompt, render_annotation_prompt
+
+# Qwen's chat template around the text: per turn <|im_start|>, the role, a newline, <|im_end|> and a
+# newline; the generation prompt <|im_start|>assistant and a newline; <|vision_start|> and
+# <|vision_end|> around each image's pads.
+TURN_OVERHEAD = 5
+GENERATION_PROMPT = 3
+IMAGE_DELIMITERS = 2
+BYTE_BOUND = "upper bound (UTF-8 bytes)"
 
 
 def load_tokenizer(model: str) -> Any:
-    """The tokenizer (with chat template) of a local folder or cached hub model."""
+    """The tokenizer (with chat template) of a local folder or cached hub model; a
+    :class:`ModelUnavailableError` when the model is not there (``engines/common.py``)."""
     try:
         from transformers import AutoProcessor, AutoTokenizer
     except ImportError as exc:
         raise MissingExtraError("transformers", "transformers") from exc
+    require_model(model)
     try:
         return AutoProcessor.from_pretrained(model)
-    except Exception:  # processors are optional; a plain tokenizer also has the chat template
+    except Exception as exc:  # processors are optional; a plain tokenizer also has the chat template
+        unavailable = model_unavailable(model, exc)
+        if unavailable is not None:
+            raise unavailable from exc
+    try:
         return AutoTokenizer.from_pretrained(model)
+    except Exception as exc:
+        unavailable = model_unavailable(model, exc)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise unavailable or ConfigError(
+            f"{model}: no tokenizer could be loaded ({type(exc).__name__}: {first})",
+            hint="pass a checkpoint folder or hub id that has its tokenizer files (tokenizer.json, tokenizer_config.json)",
+        ) from exc
+
+
+def text_token_bound(messages: list[ChatMessage]) -> int:
+    """The text tokens of ``messages`` (images' delimiters and the generation prompt included, the
+    images' pads not) as at most a byte-level BPE tokenizer with Qwen's chat template makes them."""
+    total = GENERATION_PROMPT
+    for message in messages:
+        total += TURN_OVERHEAD
+        for part in message["content"]:
+            if part["type"] == "image":
+                total += IMAGE_DELIMITERS
+            else:
+                total += len(part["text"].encode("utf-8"))
+    return total
+
+
+def budget_tokenizer(model: str | None) -> tuple[Any | None, str, str | None]:
+    """What ``run --dry-run`` counts text with: the tokenizer (None: the byte bound), its label,
+    and one line for stderr when the count is the bound (the reason, and how to count exactly)."""
+    if not model:
+        return (
+            None,
+            BYTE_BOUND,
+            f"text tokens are an {BYTE_BOUND}: --model with a local tokenizer counts them exactly",
+        )
+    try:
+        return load_tokenizer(model), f"tokenizer {model}", None
+    except ModelUnavailableError as exc:
+        line = f"text tokens are an {BYTE_BOUND}: {exc}; to count them exactly, {exc.hint}"
+        return None, BYTE_BOUND, line
 
 
 def prompt_tokens(prepared: PreparedPrompt, tokenizer: Any | None = None) -> dict[str, Any]:
@@ -83,6 +138,7 @@ class BudgetReport:
     text_tokens: int | None = 0  # everything else the chat template renders, delimiters included
     prompt_tokens: int | None = 0  # what the engine reports: text tokens + the images' pad tokens
     per_frame: list[dict[str, Any]] = field(default_factory=list)
+    text_counted: str = BYTE_BOUND  # "tokenizer NAME", or the byte bound
 
     def totals(
         self,
@@ -98,6 +154,7 @@ class BudgetReport:
             "bad_input": self.bad_input,
             "image_tokens": self.image_tokens,
             "text_tokens": self.text_tokens,
+            "text_tokens_counted": self.text_counted,
             "prompt_tokens": prompt,
             "prompt_tokens_per_frame": None if prompt is None or not self.frames else prompt / self.frames,
             "completion_tokens_assumed": completion_tokens_per_frame * self.frames,
@@ -119,22 +176,26 @@ class BudgetReport:
 
 
 def token_budget(
-    frames: Iterable[Any], policy: ImagePolicy, tokenizer: Any | None = None
+    frames: Iterable[Any], policy: ImagePolicy, tokenizer: Any | None = None, text_counted: str = BYTE_BOUND
 ) -> Iterator[BudgetReport]:
     """Render every frame's prompt without decoding a pixel and add up its tokens.
 
     Yields the running report after each frame (the CLI prints progress from it); the last one is
-    the total. Frames without a future are counted as skipped, as ``run`` would skip them.
+    the total. Frames without a future are counted as skipped, as ``run`` would skip them. Without
+    a tokenizer the text is counted by :func:`text_token_bound`.
     """
-    known = 0 if tokenizer is not None else None
-    report = BudgetReport(text_tokens=known, prompt_tokens=known)
+    report = BudgetReport(text_counted=text_counted if tokenizer is not None else BYTE_BOUND)
     for item in frames:
         if isinstance(item, ReaderIssue):
             report.bad_input += 1
         elif item.future_xy is None:
             report.skipped += 1
         else:
-            counts = prompt_tokens(render_annotation_prompt(item, policy, decode_images=False), tokenizer)
+            prepared = render_annotation_prompt(item, policy, decode_images=False)
+            counts = prompt_tokens(prepared, tokenizer)
+            if tokenizer is None:
+                counts["text_tokens"] = text_token_bound(prepared.messages)
+                counts["total_tokens"] = counts["text_tokens"] + sum(i.tokens for i in prepared.images)
             report.frames += 1
             report.image_tokens += counts["image_tokens"]
             if report.text_tokens is not None and report.prompt_tokens is not None:

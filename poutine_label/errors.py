@@ -41,6 +41,15 @@ class EngineError(PoutineError):
     """An inference engine failed (not a bad answer: those become failure records)."""
 
 
+class ModelUnavailableError(ConfigError, EngineError):
+    """A model that cannot be loaded from here: no such folder, not in the hub cache, or the hub
+    refused it or could not be reached. The message names the model and where it was looked for.
+
+    The user fixes ``--model`` (exit 1, as for a :class:`ConfigError`); it is an
+    :class:`EngineError` too, so that an engine that finds out at its first request (vLLM) stops
+    the run as a dead engine does instead of failing each request."""
+
+
 class MissingExtraError(PoutineError):
     """An optional dependency is not installed."""
 
@@ -51,3 +60,13 @@ class MissingExtraError(PoutineError):
         )
         self.package = package
         self.extra = extra
+
+
+def exception_chain(exc: BaseException) -> list[BaseException]:
+    """``exc`` and the exceptions it was raised from or while handling, each once (at most 32)."""
+    seen: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and not any(current is s for s in seen) and len(seen) < 32:
+        seen.append(current)
+        current = current.__cause__ or current.__context__
+    return seen

@@ -39,7 +39,7 @@ def test_dry_run_counts_equal_the_engines_prompt_tokens(runner, demo_dataset, ti
     assert budget["gpu_hours"] == pytest.approx(total / 1000 / 3600 * 4)
 
 
-def test_dry_run_without_a_tokenizer_reports_image_tokens(runner, demo_dataset, tmp_path):
+def test_dry_run_without_a_tokenizer_bounds_the_text_tokens(runner, demo_dataset, tmp_path):
     result = runner.invoke(
         app,
         [
@@ -59,7 +59,10 @@ def test_dry_run_without_a_tokenizer_reports_image_tokens(runner, demo_dataset, 
     data = json.loads(result.stdout)
     assert data["frames"] == 6 and data["skipped"] == 2
     # the 960 x 600 front view under the 512 x 512 budget is 644 x 392: 23 x 14 = 322 tokens
-    assert data["image_tokens"] == 6 * (322 + 8 * 54 + 18) and data["text_tokens"] is None
+    assert data["image_tokens"] == 6 * (322 + 8 * 54 + 18)
+    # the text as UTF-8 bytes plus the chat template's tokens, said to be an upper bound
+    assert data["text_tokens_counted"] == "upper bound (UTF-8 bytes)" and data["text_tokens"] > 0
+    assert "upper bound" in result.stderr and "--model" in result.stderr
 
 
 def test_estimate_arithmetic():

@@ -152,9 +152,12 @@ def test_run_inspect_export_with_the_scripted_engine(runner, demo_dataset, tmp_p
     exported = runner.invoke(app, ["export", "sft", "--store", str(store), "--out", str(out)])
     assert exported.exit_code == 0, exported.output
     rows = [json.loads(line) for line in (out / "sft.jsonl").read_text().splitlines()]
-    assert len(rows) == 6  # frames-jsonl: every frame, half of them with their caption (share 0.5)
+    # frames-jsonl captioned whole: every frame, each with its caption (the default share uses every
+    # caption where every pool frame has one), and nothing to warn about
+    assert len(rows) == 6
     cot = [r for r in rows if len(r["messages"]) == 9]
-    assert len(cot) == 3 and json.loads(exported.stdout)["datasets"]["frames-jsonl"]["captions_used"] == 3
+    assert len(cot) == 6 and json.loads(exported.stdout)["datasets"]["frames-jsonl"]["captions_used"] == 6
+    assert json.loads(exported.stdout)["warnings"] == [] and "warning" not in exported.stderr
     messages = cot[0]["messages"]
     assert [m["role"] for m in messages] == ["system"] + ["user", "assistant"] * 4
     assert messages[1]["content"].count("<image>") == len(rows[0]["images"]) == 3

@@ -211,7 +211,7 @@ def test_sql_interrupts_a_query_past_its_timeout(runner, store):
     query = "SELECT sum(a.range * b.range) FROM range(1000000000) a, range(1000000000) b"
     result = invoke(runner, "sql", query, "--store", store, "--timeout", "0.5")
     assert result.exit_code == 1, result.output
-    assert result.stderr.startswith("error (error): query exceeded --timeout 0.5 s\n")
+    assert result.stderr.startswith("error (SQL): query exceeded --timeout 0.5 s\n")
     assert "next step: " in result.stderr and "Traceback" not in result.output
 
 
@@ -259,7 +259,7 @@ def test_sql_refuses_writes_with_a_clear_error_and_writes_nothing(runner, store,
     query = query.format(out=out, dir=tmp_path / "export", part=part)
     result = invoke(runner, "sql", query, "--store", store)
     assert result.exit_code == 1, result.output
-    assert result.stderr.startswith("error (error): ") and "next step:" in result.stderr
+    assert result.stderr.startswith("error (SQL): ") and "next step:" in result.stderr
     assert "Traceback" not in result.output
     assert not out.exists() and not (tmp_path / "export").exists()
     assert {p.relative_to(store): p.read_bytes() for p in store.rglob("*") if p.is_file()} == before

@@ -16,7 +16,7 @@ pytest.importorskip("xgrammar")
 from PIL import Image
 
 from poutine_label.answers import RetryPolicy, answer_requests, validate_answer
-from poutine_label.errors import ConfigError, EngineError, MissingExtraError
+from poutine_label.errors import ConfigError, EngineError, MissingExtraError, ModelUnavailableError
 from poutine_label.frames import Frame, FrameKey, View
 from poutine_label.hashing import bytes_hash
 from poutine_label.images import DecodedImage, ImagePolicy, image_tokens
@@ -240,9 +240,11 @@ def test_missing_extra(monkeypatch: pytest.MonkeyPatch, tiny_model_dir: Path) ->
     assert info.value.package == "xgrammar" and info.value.extra == "transformers"
 
 
-def test_missing_model_is_engine_error(tmp_path: Path) -> None:
-    with pytest.raises(EngineError, match="could not load"):
-        TransformersEngine(EngineConfig(str(tmp_path / "nothing-here"), {"device": "cpu"}))
+def test_missing_model_is_one_line_naming_it(tmp_path: Path) -> None:
+    missing = tmp_path / "nothing-here"
+    with pytest.raises(ModelUnavailableError, match="no such folder") as info:
+        TransformersEngine(EngineConfig(str(missing), {"device": "cpu"}))
+    assert str(missing) in str(info.value) and "\n" not in str(info.value)
 
 
 def test_options_are_coerced() -> None:

@@ -44,18 +44,23 @@ from typing import Any
 import duckdb
 
 from poutine_label.errors import PoutineError
-from poutine_label.store import CaptionStore
+from poutine_label.store import VIEWS, CaptionStore, view_columns
 from poutine_label.store.integrity import is_read_error
 from poutine_label.store.layout import TABLES, run_record_files
 
 _QUERY_HINT = "use SELECT (or WITH, DESCRIBE, SHOW, SUMMARIZE, PIVOT, EXPLAIN); the store is not changed"
 
 
-class ReadOnlyQueryError(PoutineError):
-    """A statement ``inspect sql`` does not run (it could write, or it is not one query)."""
+class QueryError(PoutineError):
+    """A query ``inspect sql`` refused, that failed, or that ran out of time (the CLI: ``error (SQL)``)."""
 
 
-class QueryTimeoutError(PoutineError):
+class ReadOnlyQueryError(QueryError):
+    """A statement ``inspect sql`` does not run (it could write, or it is not one query), or one
+    that DuckDB could not run (its message, with the views and the named views' columns)."""
+
+
+class QueryTimeoutError(QueryError):
     """A query ran past its time limit and was interrupted."""
 
 
@@ -217,7 +222,7 @@ def run_query(
                     f"query exceeded --timeout {timeout:g} s",
                     hint="narrow the query (WHERE, LIMIT) or raise --timeout (0: no limit)",
                 ) from exc
-            hint = "the views: " + ", ".join(view_names(con))
+            hint = views_hint(con, query)
             if isinstance(exc, duckdb.PermissionException):
                 hint = "inspect sql opens the store's files only; " + hint
             raise ReadOnlyQueryError(str(exc).strip().splitlines()[0], hint=hint) from exc
@@ -227,8 +232,28 @@ def run_query(
     return columns, rows
 
 
-def view_names(con: duckdb.DuckDBPyConnection) -> list[str]:
-    rows = con.execute(
-        "SELECT view_name FROM duckdb_views() WHERE NOT internal AND schema_name = 'main' ORDER BY 1"
-    ).fetchall()
-    return [r[0] for r in rows]
+def _named_views(query: str) -> list[str]:
+    """The store's views that ``query`` names, in the order it first names them."""
+    try:
+        found = duckdb.tokenize(query)
+    except (duckdb.Error, ValueError):
+        return []
+    ends = [start for start, _ in found[1:]] + [len(query)]
+    named: list[str] = []
+    for (start, kind), end in zip(found, ends, strict=True):
+        word = query[start:end].strip().strip('"').lower()
+        if kind == duckdb.token_type.identifier and word in VIEWS and word not in named:
+            named.append(word)
+    return named
+
+
+def views_hint(con: duckdb.DuckDBPyConnection, query: str) -> str:
+    """The next step of a failed query: the store's views (the public ones only), and the columns
+    of each view the query names."""
+    parts = ["the views: " + ", ".join(VIEWS)]
+    for view in _named_views(query):
+        try:
+            parts.append(f"{view} has " + ", ".join(view_columns(con, view)))
+        except duckdb.Error:  # the query's own error is the one to report
+            continue
+    return "; ".join(parts)

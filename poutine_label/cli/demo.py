@@ -25,10 +25,12 @@ def demo_command(
     )
     q = shlex.quote
     store = q(str(demo.store))
+    frames = q(str(demo.frames_jsonl))
     lines = [
-        f"poutine-label run --dataset frames-jsonl --root {q(str(demo.frames_jsonl))} --store {store} --model {q(str(demo.model))}",
+        f"poutine-label run --dataset frames-jsonl --root {frames} --store {store} --model {q(str(demo.model))}",
         f"poutine-label inspect summary --store {store}",
-        f"poutine-label export sft --store {store} --out {q(str(demo.export))}",
+        # named: after the runs of the other datasets the store holds several, and export asks which
+        f"poutine-label export sft --store {store} --dataset frames-jsonl --root {frames} --out {q(str(demo.export))}",
     ]
     for name, root in demo.datasets.items():
         lines.insert(

@@ -30,16 +30,20 @@ import os
 import sys
 import traceback
 
+from poutine_label.audit.sql import QueryError
 from poutine_label.cli.output import safe_text
 from poutine_label.errors import (
     ConfigError,
     DatasetError,
     EngineError,
     MissingExtraError,
+    ModelUnavailableError,
     PluginError,
     PoutineError,
     StoreError,
+    exception_chain,
 )
+from poutine_label.export.samples import ExportError
 from poutine_label.store.diskio import DISK_FULL_ERRNOS
 from poutine_label.store.integrity import is_read_error
 
@@ -73,16 +77,20 @@ class DiskFull(Exception):
     """A write that found its disk (or quota) full; the message is the file, when known."""
 
 
-# (type, exit code, label, default next step)
-ERROR_TABLE: list[tuple[type[BaseException], int, str, str]] = [
+# (type, exit code, label, default next step); the label names the kind in a user's words, and
+# the base class alone has none: ``error: ...``, never ``error (error): ...``
+ERROR_TABLE: list[tuple[type[BaseException], int, str | None, str]] = [
     (DiskFull, EXIT_STORE, "disk full", DISK_FULL_HINT),
     (MissingExtraError, EXIT_ERROR, "missing dependency", "install the extra named above"),
+    (ModelUnavailableError, EXIT_ERROR, "model not available", "check --model"),
+    (QueryError, EXIT_ERROR, "SQL", "see `poutine-label inspect sql --help`"),
+    (ExportError, EXIT_ERROR, "export", "nothing was written for this export"),
     (DatasetError, EXIT_ERROR, "bad input", "fix or remove that record, or drop --strict to skip it"),
     (ConfigError, EXIT_ERROR, "configuration", "see --help for the option"),
     (PluginError, EXIT_ERROR, "plugin", "run `poutine-label datasets list` or `poutine-label engines list`"),
     (StoreError, EXIT_STORE, "store", "check the --store path"),
     (EngineError, EXIT_ENGINE, "engine", "fix the engine problem and re-run the same command: it resumes"),
-    (PoutineError, EXIT_ERROR, "error", "see --help"),
+    (PoutineError, EXIT_ERROR, None, "see --help"),
     (FileNotFoundError, EXIT_ERROR, "file not found", "check the path"),
     (PermissionError, EXIT_ERROR, "permission denied", "check the path's permissions"),
 ]
@@ -98,16 +106,6 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else ""
 
 
-def _chain(exc: BaseException) -> list[BaseException]:
-    """``exc`` and the exceptions it was raised from or while handling, each once."""
-    seen: list[BaseException] = []
-    current: BaseException | None = exc
-    while current is not None and not any(current is s for s in seen) and len(seen) < 32:
-        seen.append(current)
-        current = current.__cause__ or current.__context__
-    return seen
-
-
 def _is_disk_full(exc: BaseException) -> bool:
     if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
         return True
@@ -121,7 +119,7 @@ def disk_full(exc: BaseException) -> DiskFull | None:
     library's own errors name what failed and what to do, a full store included)."""
     if isinstance(exc, PoutineError):
         return None
-    for cause in _chain(exc):
+    for cause in exception_chain(exc):
         if _is_disk_full(cause):
             name = getattr(cause, "filename", None) or getattr(cause, "filename2", None)
             if isinstance(name, str | bytes | os.PathLike):
@@ -148,7 +146,8 @@ def report_exception(exc: BaseException) -> int:
         if isinstance(exc, exc_type):
             hint = getattr(exc, "hint", None) or default_hint
             message = _first_line(exc) or type(exc).__name__
-            print(safe_text(f"error ({label}): {message}"), file=sys.stderr)
+            kind = f"error ({label})" if label else "error"
+            print(safe_text(f"{kind}: {message}"), file=sys.stderr)
             print(safe_text(f"  next step: {hint}"), file=sys.stderr)
             return code
     print(safe_text(f"error (unexpected): {type(exc).__name__}: {_first_line(exc)}"), file=sys.stderr)

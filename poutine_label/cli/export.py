@@ -20,7 +20,7 @@ import typer
 from poutine_label.cli.options import parse_kv, size_option
 from poutine_label.cli.output import emit_json, safe_text, stderr
 from poutine_label.export import Conditioning, export_grpo, export_sft, resolve_dataset
-from poutine_label.export.exporter import DEFAULT_CAPTION_SHARE, sft_summary_line
+from poutine_label.export.exporter import sft_summary_line
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
@@ -119,9 +119,13 @@ def sft(
         ),
     ] = None,
     caption_share: Annotated[
-        float,
-        typer.Option("--caption-share", help="share of the selected frames given their caption (paper: 0.5)"),
-    ] = DEFAULT_CAPTION_SHARE,
+        float | None,
+        typer.Option(
+            "--caption-share",
+            help="share of the selected frames given their caption (default: the paper's 0.5; "
+            "1 in a scenario whose every frame is captioned, as a frames-jsonl dataset captioned whole)",
+        ),
+    ] = None,
     seed: Seed = 0,
     no_history: NoHistory = False,
     no_intent: NoIntent = False,

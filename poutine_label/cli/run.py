@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 
 from poutine_label.answers import RetryPolicy
-from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, load_tokenizer, sizes_summary, token_budget
+from poutine_label.budget import DEFAULT_COMPLETION_TOKENS, budget_tokenizer, sizes_summary, token_budget
 from poutine_label.cli.errors import interrupted_exit_code
 from poutine_label.cli.options import (
     CURRENT_FRONT_PIXELS_HELP,
@@ -348,8 +348,8 @@ def _announcing_stop(progress: RunProgress, err: Console, grace_s: float) -> Cal
 
 def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, estimate, fmt) -> None:
     """``run --dry-run``: the token budget of every prompt, without an engine."""
-    reader = open_reader(dataset, root, reader_options)
-    tokenizer = load_tokenizer(model) if model else None
+    reader = open_reader(dataset, root, reader_options)  # the local arguments first, then the model
+    tokenizer, counted, bound_line = budget_tokenizer(model)
 
     def frames():
         count = 0
@@ -361,11 +361,13 @@ def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, e
             yield item
 
     report = None
-    for running in token_budget(frames(), image_policy, tokenizer):
+    for running in token_budget(frames(), image_policy, tokenizer, counted):
         report = running
     if report is None:
         raise ConfigError(f"no frames in {root}")
     totals = report.totals(**estimate)
+    if bound_line:
+        stderr().print(bound_line, markup=False, highlight=False, soft_wrap=True)
     if fmt is OutputFormat.json:
         emit_json({**totals, "per_frame": report.per_frame})
         return
@@ -380,5 +382,3 @@ def _dry_run(dataset, root, split, limit, reader_options, image_policy, model, e
     if len(report.per_frame) > 50:
         out.print(f"... {len(report.per_frame) - 50} more frames (--format json lists all)", markup=False)
     out.print(table("token budget", ["", "value"], [[k, v] for k, v in totals.items() if v is not None]))
-    if tokenizer is None:
-        stderr().print("text tokens need the model's tokenizer: pass --model", markup=False)

@@ -28,14 +28,13 @@ from poutine_label.export.formats import FormatWriter, writer_class
 from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
 from poutine_label.export.lengths import LengthMeter
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
-from poutine_label.export.selection import held_out_scenarios, select_scenario
+from poutine_label.export.selection import PAPER_CAPTION_SHARE, held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
 from poutine_label.export.tmpfiles import is_output_error, remove_stale_temporaries, write_atomic
 from poutine_label.frames import Frame
 from poutine_label.store import CaptionStore
 
 MANIFEST = "export.json"
-DEFAULT_CAPTION_SHARE = 0.5  # the paper: "captions accompanied half of the selected frames"
 
 
 @dataclass(frozen=True)
@@ -128,7 +127,7 @@ def export_sft(
     name: str = "sft",
     splits: list[str] | None = None,
     fraction: float | None = None,
-    caption_share: float = DEFAULT_CAPTION_SHARE,
+    caption_share: float | None = None,
     seed: int = 0,
     conditioning: Conditioning = Conditioning(),
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
@@ -140,7 +139,8 @@ def export_sft(
     The pool is every frame of the training scenarios at the dataset's native rate that has the
     SFT inputs (:meth:`DatasetSpec.open_training_pool`). ``fraction`` of each scenario's pool is
     selected (default: the reader's ``sft_fraction``, the paper's 0.2 for WOD-E2E and 0.1 for
-    CoVLA) and ``caption_share`` of those carry their caption (the paper: 0.5), the others are
+    CoVLA) and ``caption_share`` of those carry their caption (default: the paper's 0.5, or every
+    caption in a scenario whose every pool frame has one: ``selection.default_caption_share``), the others are
     trajectory-only samples of frames without one (:mod:`~poutine_label.export.selection`). With
     no store every sample is trajectory-only. Only the reader's training split is walked unless
     ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged.
@@ -151,7 +151,8 @@ def export_sft(
     if fraction is None:
         fraction = float(type(reader).sft_fraction)
     _check_unit("fraction", fraction, open_low=True)
-    _check_unit("caption share", caption_share, open_low=False)
+    if caption_share is not None:
+        _check_unit("caption share", caption_share, open_low=False)
     out_dir = Path(out_dir)
     writer_cls = writer_class(format, "sft")
     stale = _clear_stale(out_dir)
@@ -191,6 +192,7 @@ def export_sft(
             counts["captions_short"] += selection.captions_short
             counts["scenarios_short"] += 1 if selection.captions_short else 0
             counts["trajectory_at_captioned"] += selection.trajectory_at_captioned
+            counts["all_captioned"] += 1 if share is None and selection.caption_share == 1 else 0
             for choice in selection:
                 key = str(choice.frame.key)
                 if choice.use_caption:
@@ -224,6 +226,7 @@ def export_sft(
         "captions_outside_pool": outside,
         "trajectory": counts["trajectory"],
         "trajectory_at_captioned": counts["trajectory_at_captioned"],
+        "scenarios_all_captioned": counts["all_captioned"],  # the default share took every caption
     }
     summary = {
         "task": "sft",
@@ -251,10 +254,13 @@ def export_sft(
         "issues": stats.issues,  # the first 20, each naming its file and record
         "stale_temporaries_removed": stale,
         "lengths": lengths.to_json(),
-        "warnings": _sft_warnings(per_dataset, share, store is not None),
+        "warnings": _sft_warnings(
+            per_dataset, PAPER_CAPTION_SHARE if share is None else share, store is not None
+        ),
         "settings": {
             "fraction": fraction,
-            "caption_share": share,
+            "caption_share": PAPER_CAPTION_SHARE if share is None else share,
+            "caption_share_all_captioned": 1.0 if share is None else share,
             "seed": seed,
             "drop_flagged": drop_flagged,
             "intent": conditioning.intent,

@@ -22,14 +22,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from poutine_label.budget import (
+    BYTE_BOUND,
+    GENERATION_PROMPT,
+    IMAGE_DELIMITERS,
+    TURN_OVERHEAD,
+    load_tokenizer,
+)
 from poutine_label.export.images import ImageWriter
 from poutine_label.export.samples import Sample
 from poutine_label.export.sft import IMAGE_TAG
 from poutine_label.images import image_tokens
-
-TURN_OVERHEAD = 5
-GENERATION_PROMPT = 3
-IMAGE_DELIMITERS = 2
 
 
 @dataclass
@@ -57,8 +60,6 @@ class LengthMeter:
         """A meter for the images ``images`` writes; text counted with ``tokenizer`` if given."""
         if tokenizer is None:
             return cls(images.size)
-        from poutine_label.budget import load_tokenizer
-
         return cls(images.size, load_tokenizer(tokenizer), tokenizer)
 
     def _text_tokens(self, text: str) -> int:
@@ -88,9 +89,7 @@ class LengthMeter:
         self.sample.offer(total, sample.key)
 
     def to_json(self) -> dict[str, Any]:
-        counted = (
-            f"tokenizer {self.tokenizer_name}" if self.tokenizer is not None else "upper bound (UTF-8 bytes)"
-        )
+        counted = f"tokenizer {self.tokenizer_name}" if self.tokenizer is not None else BYTE_BOUND
         return {
             "longest_prompt_tokens": self.prompt.tokens,
             "longest_prompt_key": self.prompt.key,

@@ -17,6 +17,12 @@ inputs, and per scenario of ``n`` pool frames:
   count follows the share (``c_used * (1 - share) / share``): the mix stays the paper's and the
   shortfall is reported (``captions_short``), never hidden by a smaller share.
 
+The default share (``caption_share=None``) is the paper's 0.5 where the scenario's pool has frames
+without a caption (WOD-E2E and CoVLA: a native-rate pool, captions at 1 Hz), and 1 where every
+pool frame has one (a frames-jsonl dataset captioned whole, whose pool is its captioned frames):
+there, half the share would leave half the captions unused for trajectory-only samples of the
+very same frames.
+
 Every random number is a hash of (seed, purpose, frame or scenario key), not a draw from a shared
 generator, so a frame's fate depends only on its own scenario: adding scenarios, or captions to
 other scenarios, changes nothing already selected, and the same seed always gives the same export.
@@ -44,6 +50,16 @@ def stochastic_round(x: float, u: float) -> int:
     return base + (1 if u < x - base else 0)
 
 
+PAPER_CAPTION_SHARE = 0.5  # the paper: "captions accompanied half of the selected frames"
+
+
+def default_caption_share(frames: Sequence[Frame], captioned: Collection[str]) -> float:
+    """The share of a scenario without ``--caption-share``: 1 when every pool frame has a caption,
+    else the paper's (see the module docstring)."""
+    every = bool(frames) and all(str(f.key) in captioned for f in frames)
+    return 1.0 if every else PAPER_CAPTION_SHARE
+
+
 @dataclass(frozen=True)
 class Choice:
     """A selected frame and whether it becomes a chain-of-thought sample (uses its caption)."""
@@ -59,6 +75,7 @@ class ScenarioSelection:
     choices: list[Choice]
     captions_short: int = 0  # chain-of-thought samples the share asked for but no caption could fill
     trajectory_at_captioned: int = 0  # trajectory-only samples taken from captioned frames
+    caption_share: float = PAPER_CAPTION_SHARE  # the share the selection used
 
     def __iter__(self) -> Iterator[Choice]:
         return iter(self.choices)
@@ -73,12 +90,15 @@ def select_scenario(
     captioned: Collection[str],
     *,
     fraction: float,
-    caption_share: float,
+    caption_share: float | None,
     seed: int,
 ) -> ScenarioSelection:
-    """The selection of one scenario's pool frames (see the module docstring)."""
+    """The selection of one scenario's pool frames (see the module docstring); ``caption_share``
+    None is :func:`default_caption_share`."""
+    if caption_share is None:
+        caption_share = default_caption_share(frames, captioned)
     if not frames:
-        return ScenarioSelection([])
+        return ScenarioSelection([], caption_share=caption_share)
     k = min(len(frames), stochastic_round(fraction * len(frames), unit_hash(seed, "count", scenario)))
     with_caption = [f for f in frames if str(f.key) in captioned]
     wanted = stochastic_round(caption_share * k, unit_hash(seed, "cot-count", scenario))
@@ -97,6 +117,7 @@ def select_scenario(
         [Choice(f, chosen[str(f.key)]) for f in frames if str(f.key) in chosen],
         captions_short=wanted - c,
         trajectory_at_captioned=sum(1 for f in trajectory if str(f.key) in captioned),
+        caption_share=caption_share,
     )
 
 

@@ -35,7 +35,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from poutine_label.errors import PluginError
+from poutine_label.errors import ConfigError, PluginError
 from poutine_label.frames import FrameOrIssue, ImageSource
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, set_pixel_limit
 from poutine_label.plugins.generation import GenerationRequest as GenerationRequest
@@ -391,7 +391,13 @@ def get_engine(name: str) -> type[Engine]:
 
 
 def open_reader(name: str, root: Path, options: ReaderOptions | None = None) -> Reader:
+    """The reader ``name`` over ``root``: an unknown dataset, or a root that does not exist, is
+    one line before anything heavier (a store, a model) is touched."""
     cls = get_reader(name)
+    if not Path(root).exists():
+        raise ConfigError(
+            f"--root {root}: no such folder", hint=f"give the folder of the {name} dataset as downloaded"
+        )
     return cls(Path(root), options or ReaderOptions())
 
 

@@ -74,7 +74,7 @@ from poutine_label.store.migrations import migrate
 from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
-__all__ = ["CaptionStore", "StoreWarning", "StoreWriter"]
+__all__ = ["VIEWS", "CaptionStore", "StoreWarning", "StoreWriter", "view_columns"]
 
 
 class StoreWarning(UserWarning):
@@ -115,6 +115,15 @@ _DERIVED_VIEW_SQL = {
     ),
 }
 
+# The views ``connect`` creates, the ones users query (``inspect sql``); the tables it registers
+# to stand for a table without parts (``_empty_*``, ``_columns_*``) are internal.
+VIEWS: tuple[str, ...] = tuple(sorted((*_VIEW_SQL, *_DERIVED_VIEW_SQL, "runs")))
+
+
+def view_columns(con: duckdb.DuckDBPyConnection, view: str) -> list[str]:
+    """The column names of a view (or table) of ``con``, in order."""
+    return [row[0] for row in con.execute(f'DESCRIBE "{view}"').fetchall()]
+
 
 def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], batch_size: int) -> Any:
     """Arrow record batches of a query (``to_arrow_reader`` in DuckDB 2, ``fetch_arrow_reader`` in 1.x)."""
@@ -137,7 +146,7 @@ def _sql_list(paths: list[Path]) -> str:
 
 def _add_missing_columns(con: duckdb.DuckDBPyConnection, view: str, sql: str, table: str) -> None:
     """Parts written before a column existed lack it: the view gets it as typed NULLs."""
-    have = {row[0] for row in con.execute(f"DESCRIBE {view}").fetchall()}
+    have = set(view_columns(con, view))
     missing = [name for name in SCHEMAS[table].names if name not in have]
     if not missing:
         return

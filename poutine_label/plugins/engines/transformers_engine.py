@@ -39,7 +39,13 @@ from pydantic import BeforeValidator, Field, model_validator
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
 from poutine_label.hashing import canonical_json
 from poutine_label.plugins import Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.common import dtype_name, model_revision, package_version
+from poutine_label.plugins.engines.common import (
+    dtype_name,
+    model_revision,
+    model_unavailable,
+    package_version,
+    require_model,
+)
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "transformers"
@@ -137,10 +143,14 @@ class TransformersEngine(Engine):
         self.dtype = self._resolve_dtype(self.options.dtype)
         self._grammars: dict[str, Any] = {}
         try:
+            require_model(config.model, self.options.revision)
             self._load()
         except (ConfigError, EngineError):
             raise
         except Exception as exc:
+            unavailable = model_unavailable(config.model, exc, self.options.revision)
+            if unavailable is not None:
+                raise unavailable from exc
             raise EngineError(
                 f"transformers could not load {config.model!r}: {type(exc).__name__}: {exc}",
                 hint="check the model folder or hub id (HF_HUB_OFFLINE=1 needs a local copy)",

@@ -102,7 +102,12 @@ from pydantic import BeforeValidator, Field, field_validator, model_validator
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
 from poutine_label.hashing import canonical_json
 from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.common import dtype_name, model_revision, package_version
+from poutine_label.plugins.engines.common import (
+    dtype_name,
+    model_revision,
+    model_unavailable,
+    package_version,
+)
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "vllm"
@@ -617,7 +622,7 @@ class VllmEngine(AsyncEngine, Engine):
         except (ConfigError, EngineError):
             raise
         except Exception as exc:
-            self._start_error = EngineError(
+            self._start_error = model_unavailable(self.model, exc, self.options.revision) or EngineError(
                 f"vLLM could not start {self.model!r}: {type(exc).__name__}: {exc}",
                 hint="check the model id or folder, tensor_parallel_size against the visible GPUs, "
                 "and max_model_len/gpu_memory_utilization against GPU memory",
