@@ -86,6 +86,8 @@ def test_demo_run_stores_only_schema_valid_captions_and_is_idempotent(runner, de
             str(demo.export),
             "--tokenizer",
             str(demo.model),
+            "--caption-share",  # the paper's share (the default takes every caption here), so that
+            "0.5",  # trajectory-only prompts are measured too
         ],
     )
     assert exported.exit_code == 0, exported.output

@@ -29,7 +29,7 @@ import pytest
 from PIL import Image
 
 from poutine_label.answers import RetryPolicy, answer_requests, validate_answer
-from poutine_label.errors import ConfigError, EngineError, MissingExtraError
+from poutine_label.errors import ConfigError, EngineError, MissingExtraError, ModelUnavailableError
 from poutine_label.plugins import (
     EngineConfig,
     GenerationRequest,
@@ -504,6 +504,26 @@ def test_a_failed_start_is_an_engine_error(fake_vllm, monkeypatch: pytest.Monkey
     assert "tensor_parallel_size" in info.value.hint
     with pytest.raises(EngineError, match="could not start"):  # not retried for every request
         engine.generate([_request(1, [(56, 56)])])
+    engine.close()
+
+
+def test_a_start_that_finds_no_model_is_one_line_naming_it(
+    fake_vllm, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    def not_cached(args: Any, usage_context: Any = None) -> None:  # as transformers wraps the hub's error
+        try:
+            raise LocalEntryNotFoundError("Cannot find the requested files in the disk cache")
+        except LocalEntryNotFoundError as exc:
+            raise OSError("We couldn't connect to 'https://huggingface.co' to load the files") from exc
+
+    monkeypatch.setattr(_FakeAsyncLLM, "from_engine_args", not_cached)
+    engine = VllmEngine(EngineConfig("org/not-cached"))
+    with pytest.raises(ModelUnavailableError, match="'org/not-cached' is not a local folder") as info:
+        engine.generate([_request(0, [(56, 56)])])
+    assert "hub cache" in str(info.value) and "`hf download org/not-cached`" in (info.value.hint or "")
+    assert isinstance(info.value, ConfigError)  # exit code 1: the user fixes --model
     engine.close()
 
 

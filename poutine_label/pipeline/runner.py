@@ -319,12 +319,11 @@ class CaptionRun:
     # ------------------------------------------------------------------ run
     def execute(self) -> RunReport:
         cfg = self.config
+        scopes = self.lock_scopes()  # opens the reader: a missing --root is one line before a store is made
         store = CaptionStore.open(cfg.store, create=True)
         started_at = datetime.now(UTC).isoformat(timespec="seconds")
         holder = {"run_id": self.run_id, "started_at": started_at}
-        with acquire_run_locks(
-            store.root, self.lock_scopes(), cfg.shard.index, cfg.shard.count, holder
-        ) as locks:
+        with acquire_run_locks(store.root, scopes, cfg.shard.index, cfg.shard.count, holder) as locks:
             return self._execute_locked(store, locks, started_at)
 
     def _locked_spec(self, store: CaptionStore, locks: RunLocks) -> FeedSpec:
