@@ -1,34 +1,27 @@
 """The executors a run can take (``run --executor``), and :func:`run`, which picks one.
 
-An executor is a callable that runs a configured run to its report. ``local``
-(:class:`~poutine_label.pipeline.runner.CaptionRun`: feeder, answering and writer in this process)
-and ``ray`` (:class:`~poutine_label.pipeline.ray_executor.RayCaptionRun`: the same stages as a Ray
-Data pipeline) are the two in :data:`EXECUTORS`. This module sits above both: the runner knows no
-executor but its own, and the Ray executor builds on the runner one way (Ray itself is imported
-only when a Ray run starts).
+An executor is an :class:`~poutine_label.pipeline.base.Executor`: ``execute(config, progress)``
+runs a configured run to its report. ``local`` (:class:`~poutine_label.pipeline.runner.LocalExecutor`:
+feeder, answering and writer in this process) and ``ray``
+(:class:`~poutine_label.pipeline.ray_executor.RayExecutor`: the same stages as a Ray Data pipeline)
+are the two in :data:`EXECUTORS`. This module sits above both; they share the run frame of
+``base.py`` and the answer writer of ``writing.py``, and neither imports the other (Ray itself is
+imported only when a Ray run starts).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from poutine_label.errors import ConfigError
-from poutine_label.pipeline.ray_executor import RayCaptionRun
-from poutine_label.pipeline.runner import CaptionRun, ProgressCallback, RunConfig, RunReport
+from poutine_label.pipeline.base import Executor
+from poutine_label.pipeline.config import RunConfig
+from poutine_label.pipeline.ray_executor import RayExecutor
+from poutine_label.pipeline.report import ProgressCallback, RunReport
+from poutine_label.pipeline.runner import LocalExecutor
 from poutine_label.plugins import get_engine, get_reader
 
-Executor = Callable[[RunConfig, ProgressCallback | None], RunReport]
+__all__ = ["EXECUTORS", "Executor", "check_plugin_options", "run"]
 
-
-def _local(config: RunConfig, progress: ProgressCallback | None) -> RunReport:
-    return CaptionRun(config, progress=progress).execute()
-
-
-def _ray(config: RunConfig, progress: ProgressCallback | None) -> RunReport:
-    return RayCaptionRun(config, progress=progress).execute()
-
-
-EXECUTORS: dict[str, Executor] = {"local": _local, "ray": _ray}
+EXECUTORS: dict[str, Executor] = {executor.name: executor for executor in (LocalExecutor(), RayExecutor())}
 
 
 def check_plugin_options(config: RunConfig) -> None:
@@ -42,9 +35,9 @@ def check_plugin_options(config: RunConfig) -> None:
 def run(config: RunConfig, *, progress: ProgressCallback | None = None) -> RunReport:
     """Run captioning as configured, on the executor ``config.executor`` names."""
     check_plugin_options(config)
-    executor = EXECUTORS.get(config.executor)
+    executor = EXECUTORS.get(str(config.executor))
     if executor is None:
         raise ConfigError(
             f"--executor must be one of {', '.join(sorted(EXECUTORS))}, got {config.executor!r}"
         )
-    return executor(config, progress)
+    return executor.execute(config, progress)

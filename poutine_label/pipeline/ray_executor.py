@@ -63,7 +63,7 @@ from dataclasses import replace
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import duckdb
 from PIL import Image
@@ -74,16 +74,21 @@ from poutine_label.chat import ChatMessage
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
 from poutine_label.pipeline.answering import AnswerStream
+from poutine_label.pipeline.base import FirstListing, RunBase, build_provenance, load_engine
+from poutine_label.pipeline.config import RunConfig
 from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent, SkippedEvent, frame_events
 from poutine_label.pipeline.jobs import Job
-from poutine_label.pipeline.rows import issue_row
-from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport
+from poutine_label.pipeline.report import ProgressCallback, RunInterrupted, RunReport
+from poutine_label.pipeline.rows import Provenance
 from poutine_label.pipeline.stopping import StopSignals
+from poutine_label.pipeline.writing import AnswerWriter
+from poutine_label.plugins import Engine
+from poutine_label.schemas import published_schema
 from poutine_label.store import CaptionStore, fetch_row
 from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks
 
-__all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
+__all__ = ["EngineActor", "RayCaptionRun", "RayExecutor", "engine_resources"]
 
 STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
 DEFAULT_BATCH = 64
@@ -162,18 +167,26 @@ def decode_event(payload: bytes) -> Event:
     return event
 
 
+DUPLICATE = "duplicate"  # the kind of a row for a frame listed again in its partition
+
+
 def partition_events(
     row: dict[str, Any], *, spec: Any, partitions: int, limit: int | None, stop_path: str
 ) -> Iterator[dict[str, Any]]:
-    """Stage 2: the events of one partition, until the stop marker appears (or ``limit`` jobs)."""
+    """Stage 2: the events of one partition, until the stop marker appears (or ``limit`` jobs). A
+    frame listed again is one small ``duplicate`` row: it reaches no engine."""
     ray = require_ray()
     feed: FeedSpec = ray.get(spec) if isinstance(spec, ray.ObjectRef) else spec
     jobs, checked = 0, time.monotonic()
+    listing = FirstListing()
     for event in frame_events(feed, int(row["partition"]), partitions):
         if time.monotonic() - checked >= STOP_CHECK_S:
             checked = time.monotonic()
             if os.path.exists(stop_path):
                 return
+        if listing.again(event):
+            yield {"kind": DUPLICATE, "payload": b""}
+            continue
         if isinstance(event, JobEvent):
             if limit is not None and jobs >= limit:
                 return
@@ -182,51 +195,58 @@ def partition_events(
 
 
 # ----------------------------------------------------------------------------- engine actors
-_COUNTERS = tuple(k for k, v in RunReport("").to_json().items() if isinstance(v, int))
-
-
-def _counters(report: RunReport) -> dict[str, int]:
-    return {k: getattr(report, k) for k in _COUNTERS}
-
-
 def _report_change(report: RunReport, step: Callable[[], None]) -> tuple[dict[str, int], list[str]]:
     """Run ``step``; returns what it changed in ``report``: the counters, and the rows not stored."""
-    before, listed = _counters(report), len(report.not_stored)
+    before, listed = report.counters(), len(report.not_stored)
     step()
-    delta = {k: v - before[k] for k, v in _counters(report).items() if v != before[k]}
+    delta = {k: v - before[k] for k, v in report.counters().items() if v != before[k]}
     return delta, report.not_stored[listed:]
 
 
 class EngineActor:
     """Stage 3, one per ``--engine-actors``: the engine, the answer policy and a writer of its own.
 
-    The writing is the local run's (:meth:`CaptionRun._write_answer`: the caption and its checks
-    in one group, or a failure), on a :class:`CaptionRun` of the driver's run id that only writes.
+    The writing is the local run's :class:`~poutine_label.pipeline.writing.AnswerWriter` (the
+    caption and its checks in one group, or a failure), with the driver's run id and provenance,
+    over a :class:`StoreWriter` of the actor's own part folder.
     """
 
     def __init__(self, config: RunConfig, run_id: str, stop_path: str = "") -> None:
-        self.run = CaptionRun(config, run_id=run_id)
         self.config = config
         self.stop_path = stop_path
         self.writer_id = f"{run_id}-a{uuid.uuid4().hex[:8]}"
         store = CaptionStore.open(config.store)
-        self.writer = store.writer(
+        writer = store.writer(
             self.writer_id, flush_rows=config.flush_rows, flush_seconds=config.flush_seconds
         )
+        self.report = RunReport(run_id)  # what this actor wrote; the driver sums the deltas
+        self.answers = AnswerWriter(writer, self.report, self._provenance)
+        self._engine: Engine | None = None
+        self._engine_info: dict[str, Any] = {}
+        self._prov: Provenance | None = None
         self.answering = AnswerStream(
-            self.run._engine_for_run,
+            self._load_engine,
             max_in_flight=config.max_in_flight,
             retry=config.retry,
             sampling=config.sampling,
-            schema=self.run.schema,
+            schema=published_schema(),
             on_answer=self._on_answer,
         )
         self._outcomes: dict[str, dict[str, Any]] = {}
 
+    def _load_engine(self) -> Engine:
+        if self._engine is None:
+            self._engine = load_engine(self.config)
+            self._engine_info = self._engine.info()
+        return self._engine
+
+    def _provenance(self) -> Provenance:
+        if self._prov is None:
+            self._prov = build_provenance(self.config, self.report.run_id, self._engine_info)
+        return self._prov
+
     def _on_answer(self, job: Job, answer: Answer) -> None:
-        delta, not_stored = _report_change(
-            self.run.report, lambda: self.run._write_answer(job, answer, self.writer)
-        )
+        delta, not_stored = _report_change(self.report, lambda: self.answers.answer(job, answer))
         outcome = self._outcomes.setdefault(job.caption_id, {"delta": {}, "not_stored": []})
         for key, value in delta.items():
             outcome["delta"][key] = outcome["delta"].get(key, 0) + value
@@ -240,15 +260,17 @@ class EngineActor:
         except PoutineError as exc:
             # Ray Data hands the driver a UserCodeException without its cause: the error travels as
             # a row, after what was answered is written (as the local run keeps it).
-            self.writer.flush()
+            self.answers.writer.flush()
             error = {"type": type(exc).__name__, "message": str(exc), "hint": exc.hint}
             rows = [{"kind": "error", "error": error}]
         return {"outcome": [json.dumps(r, default=str) for r in rows]}
 
     def _answer(self, batch: dict[str, Any]) -> list[dict[str, Any]]:
         rows: list[dict[str, Any]] = []
-        run_id = self.run.run_id
-        for payload in batch["payload"]:
+        for kind, payload in zip(batch["kind"], batch["payload"], strict=True):
+            if kind == DUPLICATE:
+                rows.append({"kind": DUPLICATE, "delta": {"duplicates": 1}})
+                continue
             event = decode_event(bytes(payload))
             row: dict[str, Any] = {"kind": event.kind, "delta": {}}
             if isinstance(event, IssueEvent):
@@ -256,20 +278,20 @@ class EngineActor:
                 row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
                 row["issue_text"] = str(issue)
                 if not self.config.strict:  # --strict: the driver stops at the first one
-                    self.writer.add("frames", issue_row(issue, self.config.dataset, run_id))
+                    self.answers.issue(issue, self.config.dataset)
             elif isinstance(event, SkippedEvent):
-                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
+                self.answers.frame(event.frame_row)
             elif isinstance(event, JobEvent):
                 job: Job = event.job
-                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
+                self.answers.frame(event.frame_row)
                 submitted = self.answering.submit(job)
                 row["delta"] = {"submitted": 1} if submitted else {"duplicates": 1}
                 if submitted:
                     row["caption_id"] = job.caption_id
             rows.append(row)
         self.answering.drain()  # every job of the batch is answered before the batch returns
-        self.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
-        delta, not_stored = _report_change(self.run.report, lambda: self.run._count_rejected(self.writer))
+        self.answers.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
+        delta, not_stored = _report_change(self.report, self.answers.count_rejected)
         for row in rows:
             outcome = self._outcomes.pop(row.pop("caption_id", ""), None)
             if outcome is not None:
@@ -281,7 +303,7 @@ class EngineActor:
                 "kind": "batch",
                 "delta": delta,
                 "not_stored": not_stored,
-                "engine_info": self.run._engine_info,
+                "engine_info": self._engine_info,
                 "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
             }
         )
@@ -290,9 +312,9 @@ class EngineActor:
     def __del__(self) -> None:
         try:
             self.answering.close()
-            self.writer.close()
-            if self.run._engine is not None:
-                self.run._engine.close()
+            self.answers.writer.close()
+            if self._engine is not None:
+                self._engine.close()
         except Exception:  # shutting down: nothing to report to
             pass
 
@@ -442,8 +464,10 @@ def _poutine_error(exc: BaseException) -> PoutineError | None:
 
 
 # ----------------------------------------------------------------------------- the driver
-class RayCaptionRun(CaptionRun):
+class RayCaptionRun(RunBase):
     """The driver of a Ray run: locks, done set, the pipeline, the outcomes, the run record."""
+
+    name: ClassVar[str] = "ray"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -600,3 +624,12 @@ class RayCaptionRun(CaptionRun):
         if self.report.status == "interrupted":
             raise RunInterrupted(self.report, stop.signum)
         return self.report
+
+
+class RayExecutor:
+    """``run --executor ray``: a :class:`RayCaptionRun` driving a Ray Data pipeline."""
+
+    name: ClassVar[str] = "ray"
+
+    def execute(self, config: RunConfig, progress: ProgressCallback | None) -> RunReport:
+        return RayCaptionRun(config, progress=progress).execute()
