@@ -70,6 +70,11 @@ class AnswerStream:
     def in_flight(self) -> int:
         return 0 if self.stream is None else self.stream.in_flight
 
+    @property
+    def has_room(self) -> bool:
+        """One more request would be admitted without waiting (True before the stream opens)."""
+        return self.stream is None or self.stream.in_flight < self.bound
+
     def wait_for_room(self, stop: Callable[[], bool]) -> bool:
         """Wait until one more request fits, writing what finishes meanwhile; False as soon as
         ``stop()`` is true (a signal came while the engine was full: admit nothing more)."""
@@ -102,6 +107,16 @@ class AnswerStream:
         """Write what has finished, without waiting."""
         if self.stream is not None and self.stream.in_flight:
             self._handle(self.stream.collect(0))
+
+    def step(self, wait_s: float, *, flush: bool) -> None:
+        """Wait up to ``wait_s`` for results and write them (``flush``: nothing more is submitted
+        for now, so a buffering stream starts what it holds); with nothing in flight, check the
+        engine as :meth:`drain` does at its end. For a caller that submits between steps (a Ray
+        engine actor, whose batches arrive while others are answered)."""
+        if self.stream is not None and self.stream.in_flight:
+            self._handle(self.stream.collect(wait_s, flush=flush))
+        if self.stream is not None and not self.stream.in_flight:
+            self._check_engine(idle=True)
 
     def drain(self, remaining_s: Callable[[], float | None] = lambda: None) -> None:
         """Nothing more will be submitted: answer everything in flight (retries included), for as

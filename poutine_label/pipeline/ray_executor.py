@@ -50,6 +50,7 @@ folder every node shares.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -59,7 +60,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
@@ -73,7 +74,7 @@ from poutine_label.answers import Answer
 from poutine_label.chat import ChatMessage
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
-from poutine_label.pipeline.answering import AnswerStream
+from poutine_label.pipeline.answering import WAIT_S, AnswerStream
 from poutine_label.pipeline.base import FirstListing, RunBase, build_provenance, load_engine
 from poutine_label.pipeline.config import RunConfig
 from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent, SkippedEvent, frame_events
@@ -91,7 +92,11 @@ from poutine_label.store.locks import RunLocks
 __all__ = ["EngineActor", "RayCaptionRun", "RayExecutor", "engine_resources"]
 
 STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
-DEFAULT_BATCH = 64
+DEFAULT_BATCH = 64  # --ray-batch-size without --max-in-flight (the engine's bound is not known here)
+BATCHES_PER_ACTOR = 8  # batches an engine actor holds at once (as ray.data.llm's max_concurrent_batches)
+BATCH_SHARE = 4  # the default batch: a quarter of --max-in-flight, so the batches held are 2 x the bound
+READER_BLOCK_BYTES = 1 << 20  # Ray Data's target block size for the reader tasks' rows (see _dataset)
+ROOM_WAIT_S = 0.02  # how long an actor's pump waits on the engine while its stream has room
 DEFAULT_ACTOR_CPUS = 1.0  # what an engine actor reserves (--cpus-per-actor)
 READER_CPUS = 1.0  # what a reader task reserves (Ray's default for a task)
 
@@ -203,12 +208,28 @@ def _report_change(report: RunReport, step: Callable[[], None]) -> tuple[dict[st
     return delta, report.not_stored[listed:]
 
 
+@dataclass
+class _Batch:
+    """One batch an actor holds: its outcome rows and the caption ids still to answer."""
+
+    events: list[tuple[str, bytes]]
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    waiting: set[str] = field(default_factory=set)
+    submitted: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
+
+
 class EngineActor:
     """Stage 3, one per ``--engine-actors``: the engine, the answer policy and a writer of its own.
 
-    The writing is the local run's :class:`~poutine_label.pipeline.writing.AnswerWriter` (the
-    caption and its checks in one group, or a failure), with the driver's run id and provenance,
-    over a :class:`StoreWriter` of the actor's own part folder.
+    Ray Data calls the actor with up to ``BATCHES_PER_ACTOR`` batches at once (one thread each).
+    Each call decodes its rows and hands them to the actor's one pump thread, which owns the engine
+    stream and the writer: it admits the jobs of every batch it holds into the one stream (while
+    fewer than the in-flight bound are in flight), writes each answer as it finishes
+    (:class:`~poutine_label.pipeline.writing.AnswerWriter`, the local run's writing, with the
+    driver's run id and provenance) and returns a batch to its call, flushed, the moment its last
+    answer is written. So the engine never drains at a batch's end: the next batches' jobs are
+    already in the stream.
     """
 
     def __init__(self, config: RunConfig, run_id: str, stop_path: str = "") -> None:
@@ -232,7 +253,128 @@ class EngineActor:
             schema=published_schema(),
             on_answer=self._on_answer,
         )
-        self._outcomes: dict[str, dict[str, Any]] = {}
+        self._owner: dict[str, tuple[_Batch, dict[str, Any]]] = {}  # caption id -> its batch and row
+        self._inbox: list[_Batch] = []
+        self._held: list[_Batch] = []  # taken by the pump, not yet returned
+        self._wake = threading.Condition()
+        self._failure: BaseException | None = None
+        self._closed = False
+        self._pump = threading.Thread(target=self._pump_main, daemon=True, name="engine-pump")
+        self._pump.start()
+
+    # ------------------------------------------------------------------ calls (Ray's threads)
+    def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
+        if self._stopped():
+            return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
+        held = _Batch(list(zip(batch["kind"], (bytes(p) for p in batch["payload"]), strict=True)))
+        with self._wake:
+            if self._failure is None:
+                self._inbox.append(held)
+                self._wake.notify()
+        if self._failure is None:
+            held.done.wait()
+        failure = self._failure
+        if isinstance(failure, PoutineError):
+            # Ray Data hands the driver a UserCodeException without its cause: the error travels as
+            # a row, after what was answered is written (as the local run keeps it).
+            error = {"type": type(failure).__name__, "message": str(failure), "hint": failure.hint}
+            return {"outcome": [json.dumps({"kind": "error", "error": error})]}
+        if failure is not None:
+            raise failure
+        return {"outcome": [json.dumps(r, default=str) for r in held.rows]}
+
+    def _stopped(self) -> bool:
+        return bool(self.stop_path) and os.path.exists(self.stop_path)
+
+    # ------------------------------------------------------------------ the pump (one thread)
+    def _pump_main(self) -> None:
+        try:
+            while not self._closed:
+                with self._wake:
+                    if not self._inbox and not self.answering.in_flight:
+                        self._wake.wait(WAIT_S)
+                    taken, self._inbox = self._inbox, []
+                for held in taken:
+                    self._admit(held)
+                # Nothing more to admit now: a partial chunk goes to a chunk-only engine. A stream
+                # with room is looked at often, so that a batch that comes meanwhile starts soon.
+                wait = WAIT_S if not self.answering.has_room else ROOM_WAIT_S
+                self.answering.step(wait, flush=not self._inbox)
+        except BaseException as exc:  # every call waiting gets it; what was answered is written
+            with self._wake:
+                self._failure = exc
+                with contextlib.suppress(Exception):
+                    self.answers.writer.flush()
+                for held in [*self._held, *self._inbox]:
+                    held.done.set()
+
+    def _admit(self, held: _Batch) -> None:
+        """Write the batch's frames and submit its jobs (waiting, and writing answers of every
+        batch held, while the stream is full)."""
+        self._held.append(held)
+        if self._stopped():  # taken before the stop, not yet admitted: its frames stay to do
+            held.submitted = True
+            self._finish(held)
+            return
+        for kind, payload in held.events:
+            if kind == DUPLICATE:
+                held.rows.append({"kind": DUPLICATE, "delta": {"duplicates": 1}})
+                continue
+            row = self._admit_event(held, decode_event(payload))
+            held.rows.append(row)
+        held.events = []  # the prompts are in the stream now (or answered)
+        held.submitted = True
+        self._finish(held)
+
+    def _admit_event(self, held: _Batch, event: Event) -> dict[str, Any]:
+        row: dict[str, Any] = {"kind": event.kind, "delta": {}}
+        if isinstance(event, IssueEvent):
+            issue: ReaderIssue = event.issue
+            row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
+            row["issue_text"] = str(issue)
+            if not self.config.strict:  # --strict: the driver stops at the first one
+                self.answers.issue(issue, self.config.dataset)
+        elif isinstance(event, SkippedEvent):
+            self.answers.frame(event.frame_row)
+        elif isinstance(event, JobEvent):
+            job: Job = event.job
+            self.answers.frame(event.frame_row)
+            if job.caption_id in self._owner:  # the same caption id is in flight
+                row["delta"] = {"duplicates": 1}
+                return row
+            row["delta"] = {"submitted": 1}
+            held.waiting.add(job.caption_id)
+            self._owner[job.caption_id] = (held, row)
+            self.answering.submit(job)
+        return row
+
+    def _on_answer(self, job: Job, answer: Answer) -> None:
+        delta, not_stored = _report_change(self.report, lambda: self.answers.answer(job, answer))
+        held, row = self._owner.pop(job.caption_id)
+        for key, value in delta.items():
+            row["delta"][key] = row["delta"].get(key, 0) + value
+        row["not_stored"] = row.get("not_stored", []) + not_stored
+        held.waiting.discard(job.caption_id)
+        self._finish(held)
+
+    def _finish(self, held: _Batch) -> None:
+        """A batch whose jobs are all answered: flushed (a dead actor loses at most the batches it
+        holds), then handed back to its call with the rows the flush refused."""
+        if not held.submitted or held.waiting or held.done.is_set():
+            return
+        self.answers.writer.flush()
+        delta, not_stored = _report_change(self.report, self.answers.count_rejected)
+        held.rows.append(
+            {
+                "kind": "batch",
+                "delta": delta,
+                "not_stored": not_stored,
+                "engine_info": self._engine_info,
+                "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
+            }
+        )
+        self._held.remove(held)
+        held.done.set()
 
     def _load_engine(self) -> Engine:
         if self._engine is None:
@@ -245,72 +387,10 @@ class EngineActor:
             self._prov = build_provenance(self.config, self.report.run_id, self._engine_info)
         return self._prov
 
-    def _on_answer(self, job: Job, answer: Answer) -> None:
-        delta, not_stored = _report_change(self.report, lambda: self.answers.answer(job, answer))
-        outcome = self._outcomes.setdefault(job.caption_id, {"delta": {}, "not_stored": []})
-        for key, value in delta.items():
-            outcome["delta"][key] = outcome["delta"].get(key, 0) + value
-        outcome["not_stored"] += not_stored
-
-    def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
-        if self.stop_path and os.path.exists(self.stop_path):
-            return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
-        try:
-            rows = self._answer(batch)
-        except PoutineError as exc:
-            # Ray Data hands the driver a UserCodeException without its cause: the error travels as
-            # a row, after what was answered is written (as the local run keeps it).
-            self.answers.writer.flush()
-            error = {"type": type(exc).__name__, "message": str(exc), "hint": exc.hint}
-            rows = [{"kind": "error", "error": error}]
-        return {"outcome": [json.dumps(r, default=str) for r in rows]}
-
-    def _answer(self, batch: dict[str, Any]) -> list[dict[str, Any]]:
-        rows: list[dict[str, Any]] = []
-        for kind, payload in zip(batch["kind"], batch["payload"], strict=True):
-            if kind == DUPLICATE:
-                rows.append({"kind": DUPLICATE, "delta": {"duplicates": 1}})
-                continue
-            event = decode_event(bytes(payload))
-            row: dict[str, Any] = {"kind": event.kind, "delta": {}}
-            if isinstance(event, IssueEvent):
-                issue: ReaderIssue = event.issue
-                row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
-                row["issue_text"] = str(issue)
-                if not self.config.strict:  # --strict: the driver stops at the first one
-                    self.answers.issue(issue, self.config.dataset)
-            elif isinstance(event, SkippedEvent):
-                self.answers.frame(event.frame_row)
-            elif isinstance(event, JobEvent):
-                job: Job = event.job
-                self.answers.frame(event.frame_row)
-                submitted = self.answering.submit(job)
-                row["delta"] = {"submitted": 1} if submitted else {"duplicates": 1}
-                if submitted:
-                    row["caption_id"] = job.caption_id
-            rows.append(row)
-        self.answering.drain()  # every job of the batch is answered before the batch returns
-        self.answers.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
-        delta, not_stored = _report_change(self.report, self.answers.count_rejected)
-        for row in rows:
-            outcome = self._outcomes.pop(row.pop("caption_id", ""), None)
-            if outcome is not None:
-                for key, value in outcome["delta"].items():
-                    row["delta"][key] = row["delta"].get(key, 0) + value
-                row["not_stored"] = outcome["not_stored"]
-        rows.append(
-            {
-                "kind": "batch",
-                "delta": delta,
-                "not_stored": not_stored,
-                "engine_info": self._engine_info,
-                "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
-            }
-        )
-        return rows
-
     def __del__(self) -> None:
+        self._closed = True
         try:
+            self._pump.join(timeout=2 * WAIT_S)
             self.answering.close()
             self.answers.writer.close()
             if self._engine is not None:
@@ -398,6 +478,17 @@ def reader_slots(config: RunConfig, actor: Mapping[str, Any], cluster: Mapping[s
             "or a server needs little CPU), or more CPUs",
         )
     return int(free // READER_CPUS)
+
+
+def batch_size(config: RunConfig) -> int:
+    """The frames of one engine actor's batch (``--ray-batch-size``): by default a quarter of
+    ``--max-in-flight``, so that the ``BATCHES_PER_ACTOR`` batches an actor holds are twice the
+    in-flight bound, and the stream stays full while the last answers of some batches come in."""
+    if config.ray_batch_size:
+        return config.ray_batch_size
+    if config.max_in_flight:
+        return max(1, -(-config.max_in_flight // BATCH_SHARE))
+    return DEFAULT_BATCH
 
 
 def placement_group_strategy(bundles: int) -> dict[str, Any]:
@@ -497,6 +588,10 @@ class RayCaptionRun(RunBase):
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = False  # the run's own progress, fed from the actors
         context.print_on_execution_start = False
+        # Small blocks out of the readers: a task of the actors' stage gets one bundle of blocks
+        # and calls the actor for its batches one after another, so blocks of many batches would
+        # let an actor hold only as many batches as there are reader blocks in flight.
+        context.target_max_block_size = READER_BLOCK_BYTES
         actor = engine_resources(cfg, float(resources.get("GPU", 0)))
         readers = min(partitions, reader_slots(cfg, actor, resources))  # checked before the run began
         units = ray.data.from_items(
@@ -523,8 +618,15 @@ class RayCaptionRun(RunBase):
                 "stop_path": str(stop_path),
             },
             **placement,
-            batch_size=cfg.ray_batch_size or cfg.max_in_flight or DEFAULT_BATCH,
-            compute=ray.data.ActorPoolStrategy(size=cfg.engine_actors),
+            batch_size=batch_size(cfg),
+            # Several batches per actor at once (as ray.data.llm's max_concurrent_batches), one
+            # thread each, all feeding the actor's one stream; Ray sends the next ones ahead.
+            compute=ray.data.ActorPoolStrategy(
+                size=cfg.engine_actors,
+                max_concurrent_calls_per_actor=BATCHES_PER_ACTOR,
+                enable_true_multi_threading=True,
+                max_tasks_in_flight_per_actor=2 * BATCHES_PER_ACTOR,
+            ),
             num_gpus=actor["num_gpus"],
             num_cpus=actor["num_cpus"],
             # Restarts of a dead actor and re-runs of its batches: Ray Data's defaults for an actor
