@@ -474,3 +474,108 @@ def test_two_engine_actors_on_a_two_cpu_cluster_refuse_at_once_or_finish(ray_sit
     sigterm = out["sigterm"]
     assert sigterm["status"] == sigterm["record"] == "interrupted" and sigterm["by"] == "SIGTERM"
     assert sigterm["captions"] == sigterm["stored"] == 4  # what was stored, counted from the store
+
+
+def test_a_frame_listed_twice_is_answered_once_and_counted_once(ray_cluster, larger_dataset, tmp_path):
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(larger_dataset.root, root)
+    lines = (root / "frames.jsonl").read_text().splitlines()
+    # Three frames listed again, at the end: in batches of 2 over two actors they would otherwise
+    # reach another batch (and maybe the other actor) than their first listing.
+    (root / "frames.jsonl").write_text("\n".join([*lines, lines[0], lines[7], lines[29]]) + "\n")
+    twice = type(larger_dataset)(root)
+    counted = ("frames_seen", "submitted", "captions", "failures", "duplicates")
+    local = run(config(twice, tmp_path / "local", executor="local"))
+    remote = run(config(twice, tmp_path / "ray", engine_actors=2, ray_batch_size=2, max_in_flight=2))
+    assert {k: getattr(remote, k) for k in counted} == {k: getattr(local, k) for k in counted}
+    assert (remote.frames_seen, remote.submitted, remote.captions, remote.duplicates) == (30, 30, 30, 3)
+    raw = f"SELECT count(*), count(DISTINCT caption_id) FROM read_parquet('{tmp_path / 'ray'}/captions/*/*.parquet')"
+    assert stored(tmp_path / "ray", raw) == [(30, 30)]  # answered once: no second row in any part
+    assert captions(tmp_path / "ray") == captions(tmp_path / "local")
+
+
+# A cluster of two nodes (ray.cluster_utils.Cluster: two raylets on this machine, the store on the
+# disk both see), in a process of its own: the same caption ids as a local run, reader tasks and
+# engine actors on both nodes; then a run during which the second node is removed (its actors and
+# tasks killed) still stores one caption per frame.
+TWO_NODE_SCRIPT = """
+import json, os, sys, threading, time
+from pathlib import Path
+from ray.cluster_utils import Cluster
+from poutine_label.pipeline import RunConfig, run
+from poutine_label.store import CaptionStore
+
+root, work = Path(sys.argv[1]), Path(sys.argv[2])
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
+second = cluster.add_node(num_cpus=2)
+cluster.wait_for_nodes()
+import ray
+ray.init(address=cluster.address, logging_level="warning", log_to_driver=False,
+         runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}})
+out = {"nodes": sorted(n["NodeID"] for n in ray.nodes() if n["Alive"])}
+
+def cfg(store, **over):
+    base = dict(dataset="frames-jsonl", root=root, store=work / store, engine="ray-scripted", model="m",
+                executor="ray", engine_actors=2, ray_partitions=2, ray_batch_size=3, max_in_flight=3)
+    return RunConfig(**{**base, **over})
+
+def ids(store):
+    con = CaptionStore.open(work / store).connect()
+    return con.execute("SELECT frame_key, caption_id FROM captions ORDER BY 1").fetchall()
+
+local = run(cfg("local", executor="local"))
+remote = run(cfg("ray"))
+record = next(r for r in CaptionStore.open(work / "ray").run_records() if r["run_id"] == remote.run_id)
+out["same_ids"] = ids("ray") == ids("local") and len(ids("local")) == 30
+out["actor_nodes"] = sorted({a["node"] for a in record["cluster"]["engine_actors"]})
+out["reader_nodes"] = record["cluster"]["reader_nodes"]
+out["record_nodes"] = len(record["cluster"]["nodes"])
+
+def remove_the_second_node():
+    deadline = time.monotonic() + 120
+    while not list((work / "removed").glob("captions/*/part-*.parquet")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    cluster.remove_node(second, allow_graceful=False)
+    out["removed_at_parts"] = len(list((work / "removed").glob("captions/*/part-*.parquet")))
+
+threading.Thread(target=remove_the_second_node, daemon=True).start()
+report = run(cfg("removed", engine_options={"delay_s": "0.3"}, flush_rows=1))
+con = CaptionStore.open(work / "removed").connect()
+out["removed"] = {"status": report.status,
+                  "captions": con.execute("SELECT count(*), count(DISTINCT frame_key) FROM captions").fetchall()[0],
+                  "alive": sum(1 for n in ray.nodes() if n["Alive"])}
+record = next(r for r in CaptionStore.open(work / "removed").run_records() if r["run_id"] == report.run_id)
+out["removed"]["writers"] = len(record["cluster"]["engine_actors"])
+print("RESULT " + json.dumps(out), flush=True)
+ray.shutdown()
+cluster.shutdown()
+"""
+
+
+def test_two_nodes_store_the_local_ids_and_survive_losing_one(ray_site, larger_dataset, tmp_path):
+    import subprocess
+    import sys
+
+    path = os.pathsep.join(p for p in (str(ray_site), str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONPATH": path, "NO_COLOR": "1", "HF_HUB_OFFLINE": "1"}
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run(
+        [sys.executable, "-c", TWO_NODE_SCRIPT, str(larger_dataset.root), str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=480,
+    )
+    lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
+    assert lines, done.stdout[-3000:] + done.stderr[-3000:]
+    out = json.loads(lines[-1][len("RESULT ") :])
+    assert len(out["nodes"]) == 2 and out["record_nodes"] == 2, out
+    assert out["same_ids"], out
+    assert out["actor_nodes"] == out["nodes"], out  # one engine actor on each node
+    assert out["reader_nodes"] == out["nodes"], out  # and reader tasks on each
+    removed = out["removed"]
+    assert removed["status"] == "completed" and removed["alive"] == 1, out
+    assert 0 < out["removed_at_parts"] < 30, out  # removed mid-run (a part per caption flushed)
+    assert removed["captions"] == [30, 30], out  # one caption per frame after the node's loss

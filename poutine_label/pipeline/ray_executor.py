@@ -184,19 +184,20 @@ def partition_events(
     feed: FeedSpec = ray.get(spec) if isinstance(spec, ray.ObjectRef) else spec
     jobs, checked = 0, time.monotonic()
     listing = FirstListing()
+    node = ray.get_runtime_context().get_node_id()  # the run record names the nodes that read
     for event in frame_events(feed, int(row["partition"]), partitions):
         if time.monotonic() - checked >= STOP_CHECK_S:
             checked = time.monotonic()
             if os.path.exists(stop_path):
                 return
         if listing.again(event):
-            yield {"kind": DUPLICATE, "payload": b""}
+            yield {"kind": DUPLICATE, "payload": b"", "node": node}
             continue
         if isinstance(event, JobEvent):
             if limit is not None and jobs >= limit:
                 return
             jobs += 1
-        yield encode_event(event)
+        yield {**encode_event(event), "node": node}
 
 
 # ----------------------------------------------------------------------------- engine actors
@@ -213,6 +214,7 @@ class _Batch:
     """One batch an actor holds: its outcome rows and the caption ids still to answer."""
 
     events: list[tuple[str, bytes]]
+    readers: set[str] = field(default_factory=set)  # the nodes whose reader tasks made its rows
     rows: list[dict[str, Any]] = field(default_factory=list)
     waiting: set[str] = field(default_factory=set)
     submitted: bool = False
@@ -259,6 +261,12 @@ class EngineActor:
         self._wake = threading.Condition()
         self._failure: BaseException | None = None
         self._closed = False
+        self._where = {
+            "writer": self.writer_id,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "node": require_ray().get_runtime_context().get_node_id(),
+        }
         self._pump = threading.Thread(target=self._pump_main, daemon=True, name="engine-pump")
         self._pump.start()
 
@@ -266,7 +274,10 @@ class EngineActor:
     def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
         if self._stopped():
             return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
-        held = _Batch(list(zip(batch["kind"], (bytes(p) for p in batch["payload"]), strict=True)))
+        held = _Batch(
+            list(zip(batch["kind"], (bytes(p) for p in batch["payload"]), strict=True)),
+            {str(n) for n in batch["node"]},
+        )
         with self._wake:
             if self._failure is None:
                 self._inbox.append(held)
@@ -370,7 +381,8 @@ class EngineActor:
                 "delta": delta,
                 "not_stored": not_stored,
                 "engine_info": self._engine_info,
-                "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
+                "actor": self._where,
+                "readers": sorted(held.readers),
             }
         )
         self._held.remove(held)
@@ -564,11 +576,16 @@ class RayCaptionRun(RunBase):
         super().__init__(*args, **kwargs)
         self._cluster: dict[str, Any] = {}
         self._actors: dict[str, dict[str, Any]] = {}
+        self._reader_nodes: set[str] = set()
 
     def _run_record(self, started_at: str) -> dict[str, Any]:
         record = super()._run_record(started_at)
         record["executor"] = "ray"
-        record["cluster"] = {**self._cluster, "engine_actors": list(self._actors.values())}
+        record["cluster"] = {
+            **self._cluster,
+            "engine_actors": list(self._actors.values()),
+            "reader_nodes": sorted(self._reader_nodes),
+        }
         return record
 
     def _connect(self, ray: Any) -> bool:
@@ -653,6 +670,7 @@ class RayCaptionRun(RunBase):
         elif kind == "batch":
             self._engine_info = outcome["engine_info"] or self._engine_info
             self._actors[outcome["actor"]["writer"]] = outcome["actor"]
+            self._reader_nodes.update(outcome.get("readers", []))
         for key, value in outcome.get("delta", {}).items():
             setattr(report, key, getattr(report, key) + value)
         report.not_stored += outcome.get("not_stored", [])
