@@ -16,12 +16,14 @@ sums the outcomes; the work happens in Ray:
    reserving the engine's GPUs and ``--cpus-per-actor`` CPUs, 1 by default,
    :func:`engine_resources`; at most as many reader tasks run at once as the CPUs left allow, and
    a cluster that leaves none, or lacks the actors' GPUs, is refused before anything is
-   scheduled, :func:`reader_slots`): each builds the engine plugin once,
-   answers its batches through the local run's :class:`AnswerStream` (answer policy, retries,
-   in-flight bound), writes frames, captions (each with its checks, in one group) and failures
-   with its own :class:`StoreWriter` into the part folder ``<run_id>-a<id>`` (two actors never
-   write the same file; the rows carry the run's id), flushes at the end of every batch and
-   returns one small outcome row per event;
+   scheduled, :func:`reader_slots`): each builds the engine plugin once, holds up to
+   ``BATCHES_PER_ACTOR`` batches at once and answers all of them through one
+   :class:`AnswerStream` (answer policy, retries, in-flight bound), so that its engine stays full
+   across batch boundaries; writes frames, captions (each with its checks, in one group) and
+   failures with the local run's :class:`AnswerWriter` over its own :class:`StoreWriter` into the
+   part folder ``<run_id>-a<id>`` (two actors never write the same file; the rows carry the run's
+   id), flushes each batch when its last answer is written and returns one small outcome row per
+   event. A frame listed twice is dropped by its reader task (one ``duplicate`` row);
 4. **the driver** iterates the outcomes: progress, the local run's :class:`RunReport`, and
    ``runs/<run_id>.json`` naming the executor and the cluster's nodes and resources.
 
