@@ -540,8 +540,13 @@ def remove_the_second_node():
     cluster.remove_node(second, allow_graceful=False)
     out["removed_at_parts"] = len(list((work / "removed").glob("captions/*/part-*.parquet")))
 
-threading.Thread(target=remove_the_second_node, daemon=True).start()
-report = run(cfg("removed", engine_options={"delay_s": "0.3"}, flush_rows=1))
+remover = threading.Thread(target=remove_the_second_node, daemon=True)
+remover.start()
+report = run(cfg("removed", engine_options={"delay_s": "1.0"}, flush_rows=1))
+remover.join(timeout=60)
+deadline = time.monotonic() + 60  # the cluster's view of the lost node lags its removal
+while sum(1 for n in ray.nodes() if n["Alive"]) > 1 and time.monotonic() < deadline:
+    time.sleep(0.2)
 con = CaptionStore.open(work / "removed").connect()
 out["removed"] = {"status": report.status,
                   "captions": con.execute("SELECT count(*), count(DISTINCT frame_key) FROM captions").fetchall()[0],

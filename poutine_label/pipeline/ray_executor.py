@@ -52,6 +52,7 @@ folder every node shares.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import json
@@ -95,8 +96,8 @@ __all__ = ["EngineActor", "RayCaptionRun", "RayExecutor", "engine_resources"]
 
 STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
 DEFAULT_BATCH = 64  # --ray-batch-size without --max-in-flight (the engine's bound is not known here)
-BATCHES_PER_ACTOR = 8  # batches an engine actor holds at once (as ray.data.llm's max_concurrent_batches)
-BATCH_SHARE = 4  # the default batch: a quarter of --max-in-flight, so the batches held are 2 x the bound
+BATCHES_PER_ACTOR = 16  # batches an engine actor holds at once (ray.data.llm: max_concurrent_batches)
+BATCH_SHARE = 4  # the default batch: a quarter of --max-in-flight, so the batches held are 4 x the bound
 READER_BLOCK_BYTES = 1 << 20  # Ray Data's target block size for the reader tasks' rows (see _dataset)
 ROOM_WAIT_S = 0.02  # how long an actor's pump waits on the engine while its stream has room
 DEFAULT_ACTOR_CPUS = 1.0  # what an engine actor reserves (--cpus-per-actor)
@@ -221,13 +222,27 @@ class _Batch:
     waiting: set[str] = field(default_factory=set)
     submitted: bool = False
     done: threading.Event = field(default_factory=threading.Event)
+    waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]] | None = None  # the call's
+
+    def release(self) -> None:
+        """Hand the batch back to its call (from the pump thread)."""
+        self.done.set()
+        if self.waiter is not None:
+            loop, future = self.waiter
+            loop.call_soon_threadsafe(_resolve, future)
+
+
+def _resolve(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
 
 
 class EngineActor:
     """Stage 3, one per ``--engine-actors``: the engine, the answer policy and a writer of its own.
 
-    Ray Data calls the actor with up to ``BATCHES_PER_ACTOR`` batches at once (one thread each).
-    Each call decodes its rows and hands them to the actor's one pump thread, which owns the engine
+    An async actor, as ``ray.data.llm``'s engine stage: Ray Data runs up to ``BATCHES_PER_ACTOR``
+    calls at once on the actor's event loop (and, within one task, several of its batches). Each
+    call hands its rows to the actor's one pump thread and awaits them; the pump owns the engine
     stream and the writer: it admits the jobs of every batch it holds into the one stream (while
     fewer than the in-flight bound are in flight), writes each answer as it finishes
     (:class:`~poutine_label.pipeline.writing.AnswerWriter`, the local run's writing, with the
@@ -273,19 +288,23 @@ class EngineActor:
         self._pump.start()
 
     # ------------------------------------------------------------------ calls (Ray's threads)
-    def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
+    async def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
         if self._stopped():
             return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
+        loop = asyncio.get_running_loop()
         held = _Batch(
             list(zip(batch["kind"], (bytes(p) for p in batch["payload"]), strict=True)),
             {str(n) for n in batch["node"]},
+            waiter=(loop, loop.create_future()),
         )
         with self._wake:
-            if self._failure is None:
+            queued = self._failure is None
+            if queued:
                 self._inbox.append(held)
                 self._wake.notify()
-        if self._failure is None:
-            held.done.wait()
+        if queued:
+            assert held.waiter is not None
+            await held.waiter[1]
         failure = self._failure
         if isinstance(failure, PoutineError):
             # Ray Data hands the driver a UserCodeException without its cause: the error travels as
@@ -319,7 +338,7 @@ class EngineActor:
                 with contextlib.suppress(Exception):
                     self.answers.writer.flush()
                 for held in [*self._held, *self._inbox]:
-                    held.done.set()
+                    held.release()
 
     def _admit(self, held: _Batch) -> None:
         """Write the batch's frames and submit its jobs (waiting, and writing answers of every
@@ -388,7 +407,7 @@ class EngineActor:
             }
         )
         self._held.remove(held)
-        held.done.set()
+        held.release()
 
     def _load_engine(self) -> Engine:
         if self._engine is None:
@@ -496,8 +515,9 @@ def reader_slots(config: RunConfig, actor: Mapping[str, Any], cluster: Mapping[s
 
 def batch_size(config: RunConfig) -> int:
     """The frames of one engine actor's batch (``--ray-batch-size``): by default a quarter of
-    ``--max-in-flight``, so that the ``BATCHES_PER_ACTOR`` batches an actor holds are twice the
-    in-flight bound, and the stream stays full while the last answers of some batches come in."""
+    ``--max-in-flight``, so that the ``BATCHES_PER_ACTOR`` batches an actor holds are four times the
+    in-flight bound, and the stream stays full while the last answers of many batches come in (a
+    batch is held until its slowest answer)."""
     if config.ray_batch_size:
         return config.ray_batch_size
     if config.max_in_flight:
@@ -638,12 +658,11 @@ class RayCaptionRun(RunBase):
             },
             **placement,
             batch_size=batch_size(cfg),
-            # Several batches per actor at once (as ray.data.llm's max_concurrent_batches), one
-            # thread each, all feeding the actor's one stream; Ray sends the next ones ahead.
+            # Several batches per actor at once (as ray.data.llm's max_concurrent_batches: an async
+            # actor), all feeding the actor's one stream; Ray sends the next ones ahead.
             compute=ray.data.ActorPoolStrategy(
                 size=cfg.engine_actors,
                 max_concurrent_calls_per_actor=BATCHES_PER_ACTOR,
-                enable_true_multi_threading=True,
                 max_tasks_in_flight_per_actor=2 * BATCHES_PER_ACTOR,
             ),
             num_gpus=actor["num_gpus"],
