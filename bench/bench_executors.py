@@ -23,6 +23,11 @@ machine: serialising the prompts, the scheduling; ``with_startup``: the whole wa
 (method ``local`` or ``ray``): busy slot-seconds / (all slots x seconds) from the first request's
 arrival to the last's, as ``bench_streaming`` measures it (the final drain apart, ``whole_run``).
 Ray's gain is elsewhere: more engines than one process can hold, on more nodes.
+
+The default answer time (median 1.5 s, as ``bench_streaming``) keeps the engine slower than the
+preparation, as a real run is: 64 slots then need about 38 frames/s, a third of a quiet core. At
+0.5 s they need 112 frames/s, a whole core of preparation, and the figures then measure how much
+CPU the machine has left (the local executor's own occupancy falls first), not the executor.
 """
 
 from __future__ import annotations
@@ -144,7 +149,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=640)
     parser.add_argument("--slots", type=int, default=64, help="slots per engine actor")
     parser.add_argument("--in-flight", type=int, default=None, help="per engine actor; default: 2 x slots")
-    parser.add_argument("--latency-median-s", type=float, default=0.5)
+    parser.add_argument("--latency-median-s", type=float, default=1.5)
     parser.add_argument("--latency-sigma", type=float, default=0.5)
     parser.add_argument("--ray-partitions", type=int, default=2)
     parser.add_argument("--ray-batch-size", type=int, default=None, help="default: a quarter of the bound")
