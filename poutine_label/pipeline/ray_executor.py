@@ -42,7 +42,7 @@ the next run (either executor) resumes from the store.
 Stopping (a signal to the driver, as for a local run: SIGINT, SIGTERM or SIGHUP): the first
 writes a stop marker into the store (``locks/stop-<run_id>``); the reader tasks stop emitting when
 they see it, the actors take no new batch (the rows queued between the stages are dropped: their
-frames stay to do), answer and flush the batch they hold, and the run ends ``interrupted`` (exit
+frames stay to do), answer and flush the batches they hold, and the run ends ``interrupted`` (exit
 128 + the signal's number). A second signal, or the end of ``--grace-s``, leaves at once: Ray
 cancels the actors, and only their unflushed batches are lost. A run that did not complete
 reports its captions and failures as the store holds them (the outcomes of the batches in the
