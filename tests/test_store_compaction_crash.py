@@ -18,11 +18,13 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from review_fixtures import review
 from test_store import caption
 from typer.testing import CliRunner
 
 from poutine_label.audit.flags import check_rows
 from poutine_label.cli.main import app
+from poutine_label.review.records import review_row
 from poutine_label.store import CaptionStore, compaction
 from poutine_label.store import maintenance as maint
 from poutine_label.store.layout import TABLES
@@ -72,6 +74,9 @@ def build_store(root: Path) -> CaptionStore:
                     {**failed, "caption_id": f"b2:{run}-f{i}", "reason": "schema", "raw_text": "{"},
                 )
             w.add("frames", {"frame_key": row["frame_key"], "status": "queued", "run_id": run})
+            if i % 20 == 0:  # a reviewer's verdict, one part each (as `poutine-label review` writes them)
+                w.add("reviews", review_row(review(row["caption_id"], "alice", i, session_id=run)))
+                w.flush()
         w.close()
         store.write_run({"run_id": run, "status": "completed"})
     return store
@@ -83,7 +88,7 @@ def snapshot(root: Path) -> dict:
     con = store.connect()
     seen = {
         view: con.execute(f"SELECT count(*) FROM {view}").fetchone()[0]
-        for view in ("captions", "failure_log", "failures", "frames", "checks", "flags")
+        for view in ("captions", "failure_log", "failures", "frames", "checks", "flags", "review_log")
     }
     seen["caption_ids"] = sorted(r[0] for r in con.execute("SELECT caption_id FROM captions").fetchall())
     seen["rows"] = {t: sum(pq.read_metadata(p).num_rows for p in store.good_parts(t)) for t in TABLES}

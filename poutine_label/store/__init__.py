@@ -17,6 +17,8 @@ out: :attr:`CaptionStore.left_out`, and a :class:`StoreWarning` for the first tw
 * ``frames``: the latest status of each frame a run saw (queued, skipped with a reason, bad input);
 * ``runs``: one provenance record per run and shard;
 * ``checks``: the audit rule outcomes (pass, flag, skip) of each caption's latest audit;
+* ``reviews``: the latest verdict of each reviewer on each caption (``poutine-label review``);
+* ``review_log``: every verdict ever stored (append-only: a second verdict adds a row);
 * ``flags``: the checks of ``checks`` that flagged (``poutine_label.audit.rules``);
 * ``current_captions``: the current caption of each frame and configuration (model, prompt,
   schema, sampling, image policy): of a caption and its re-labels (``run --redo flagged``), the
@@ -96,6 +98,11 @@ _VIEW_SQL = {
         "SELECT * FROM {src} QUALIFY rank() OVER "
         "(PARTITION BY caption_id ORDER BY audited_at DESC, audit_id DESC) = 1"
     ),
+    "review_log": "SELECT * FROM {src}",
+    "reviews": (
+        "SELECT * FROM {src} QUALIFY row_number() OVER "
+        "(PARTITION BY caption_id, reviewer ORDER BY reviewed_at DESC, review_id DESC) = 1"
+    ),
 }
 _SOURCE_TABLE = {
     "captions": "captions",
@@ -103,6 +110,8 @@ _SOURCE_TABLE = {
     "failures": "failures",
     "frames": "frames",
     "checks": "checks",
+    "review_log": "reviews",
+    "reviews": "reviews",
 }
 # Views over views, created after the ones above.
 _DERIVED_VIEW_SQL = {

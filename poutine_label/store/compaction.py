@@ -63,6 +63,7 @@ KEY_COLUMNS = {
     "failures": ("caption_id", "run_id", "created_at", "reason"),
     "frames": ("frame_key", "source", "run_id", "created_at", "status"),
     "checks": ("caption_id", "audit_id", "rule", "audited_at"),
+    "reviews": ("review_id",),
 }
 _MOD = 2**128
 _NULL, _SEPARATOR = "\x00", "\x1f"  # a key column's null, and what joins a row's key columns

@@ -8,6 +8,7 @@
       failures/<run_id>/part-<seq>.parquet     answers that failed the policy, with raw text
       frames/<run_id>/part-<seq>.parquet       every frame a run saw (queued, skipped, bad input)
       checks/<audit_id>/part-<seq>.parquet     audit rule outcomes per caption (a run's id, or an audit's)
+      reviews/<session_id>/part-<seq>.parquet  a person's verdicts on captions (``poutine-label review``)
       runs/<run_id>.json                       one provenance record per run and shard
       quarantine/<time>/...                    bad parts and run records `store check --repair` moved
       locks/<scope>/shard-<I>of<N>.lock        flock of the run writing those frames (locks.py)
@@ -30,7 +31,7 @@ FORMAT_NAME = "poutine-label caption store"
 FORMAT_VERSION = 1
 FORMAT_FILE = "poutine-store.json"
 
-TABLES = ("captions", "failures", "frames", "checks")
+TABLES = ("captions", "failures", "frames", "checks", "reviews")
 PART_PATTERN = "{table}/{run_id}/part-{seq:06d}.parquet"
 PART_GLOB = "{table}/*/part-*.parquet"
 TMP_SUFFIX = ".tmp"

@@ -8,7 +8,10 @@ A re-label (``run --redo flagged``) is a new caption of the same frame and confi
 counts the re-labels (0 for the first caption) and ``base_caption_id`` is the id of the first
 caption, shared by all attempts (absent in parts written before re-labels existed: read as the
 caption's own id). A ``checks`` row is the outcome of one audit rule on one caption
-(``poutine_label.audit``).
+(``poutine_label.audit``). A ``reviews`` row is one person's verdict on one caption: right,
+wrong or not judged for each part (every critical-object class, the explanation, speed and
+command), an optional corrected answer, a note, and the caption's provenance as reviewed
+(``poutine_label.review.records`` holds its strict model; nothing in the captions is rewritten).
 """
 
 from __future__ import annotations
@@ -120,6 +123,35 @@ CHECKS = pa.schema(
     ]
 )
 
+# The parts of an answer a reviewer judges (each a ``verdict_<part>`` column: right | wrong | NULL).
+REVIEW_PARTS: tuple[str, ...] = (*CRITICAL_OBJECT_CLASSES, "explanation", "speed", "command")
+
+REVIEWS = pa.schema(
+    [
+        ("review_id", pa.string()),
+        ("caption_id", pa.string()),
+        ("frame_key", pa.string()),
+        ("dataset", pa.string()),
+        ("split", pa.string()),
+        ("category", pa.string()),
+        ("reviewer", pa.string()),
+        ("session_id", pa.string()),
+        ("reviewed_at", TIMESTAMP),
+        *[(f"verdict_{part}", pa.string()) for part in REVIEW_PARTS],
+        ("corrected_json", pa.string()),
+        ("note", pa.string()),
+        ("flags", pa.list_(pa.string())),  # the audit rules that flagged the caption when reviewed
+        ("stratum", pa.string()),
+        # the caption's provenance, as reviewed
+        ("answer_json", pa.string()),
+        ("caption_model", pa.string()),
+        ("caption_run_id", pa.string()),
+        ("caption_created_at", TIMESTAMP),
+        ("prompt_hash", pa.string()),
+        ("schema_hash", pa.string()),
+    ]
+)
+
 # The ``reason`` of a failures row. Engine errors (nothing was answered) are not final: a re-run
 # asks again. A row the store could not take (``store_write``) keeps its answer as raw text.
 REASON_LENGTH = "length"
@@ -146,4 +178,5 @@ SCHEMAS: dict[str, pa.Schema] = {
     "failures": FAILURES,
     "frames": FRAMES,
     "checks": CHECKS,
+    "reviews": REVIEWS,
 }
