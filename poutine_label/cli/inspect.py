@@ -1,4 +1,5 @@
-"""``poutine-label inspect``: audit a caption store (summary, audit, show, sample, flags, sql, report).
+"""``poutine-label inspect``: audit a caption store (summary, audit, show, sample, flags, sql, report,
+quality).
 
 Wiring only: the data comes from :mod:`poutine_label.audit`. Data goes to stdout (a table, or JSON
 with ``--format json``); hints go to stderr.
@@ -20,6 +21,7 @@ from poutine_label.audit.rules import RULES
 from poutine_label.audit.sql import run_query
 from poutine_label.audit.summary import summarize
 from poutine_label.cli.output import OutputFormat, emit_json, safe_text, stderr, stdout, table
+from poutine_label.review.quality import OVERALL, quality_of_store
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Audit the captions of a store.", no_args_is_help=True)
@@ -311,3 +313,59 @@ def report(
         return
     rows = [[k, v] for k, v in result.items() if k != "missing_reasons"]
     stdout().print(table("report", ["", "value"], rows))
+
+
+def _interval(p: dict[str, Any]) -> str:
+    if p["value"] is None:
+        return "-"
+    return f"{p['value']:.1%} [{p['low']:.1%}, {p['high']:.1%}] ({p['k']}/{p['n']})"
+
+
+@app.command("quality")
+def quality_command(store: StoreOpt, fmt: FormatOpt = OutputFormat.table) -> None:
+    """Measured caption quality from the reviews: accuracy per part with Wilson 95% intervals, per
+    dataset and overall; precision and recall per class; audit rule precision; Cohen's kappa."""
+    data = quality_of_store(CaptionStore.open(store))
+    if not data["verdicts"]:
+        stderr().print("no reviews in the store yet: run `poutine-label review --store DIR`", markup=False)
+    if fmt is OutputFormat.json:
+        emit_json(data)
+        return
+    out = stdout()
+    for name, group in data["groups"].items():
+        title = "overall" if name == OVERALL else f"dataset {name}"
+        rows = [["whole caption", _interval(group["caption_right"])]]
+        rows += [[part, _interval(p)] for part, p in group["parts"].items() if p["n"]]
+        out.print(
+            table(f"accuracy, {title} ({group['verdicts']} verdicts)", ["part", "accuracy [95% CI]"], rows)
+        )
+        classes = [
+            [c, _interval(v["precision"]), _interval(v["recall"])]
+            for c, v in group["classes"].items()
+            if v["precision"]["n"] or v["recall"]["n"]
+        ]
+        if classes:
+            out.print(table(f"critical objects, {title}", ["class", "precision", "recall"], classes))
+    out.print(
+        table(
+            "audit rule precision against the reviewers",
+            ["rule", "precision [95% CI]"],
+            [[rule, _interval(r)] for rule, r in data["rules"].items()],
+        )
+    )
+    if data["agreement"]:
+        out.print(
+            table(
+                "agreement between reviewers",
+                ["reviewers", "captions", "items", "Cohen's kappa"],
+                [
+                    [
+                        " / ".join(a["reviewers"]),
+                        a["captions"],
+                        a["items"],
+                        "-" if a["kappa"] is None else f"{a['kappa']:.3f}",
+                    ]
+                    for a in data["agreement"]
+                ],
+            )
+        )
