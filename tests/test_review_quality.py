@@ -113,3 +113,15 @@ def test_wilson_and_kappa_edges():
     assert cohen_kappa([]) is None
     assert cohen_kappa([("right", "right")] * 3) is None  # chance agreement is certain
     assert cohen_kappa([("right", "wrong"), ("wrong", "right")]) == pytest.approx(-1.0)
+
+
+def test_the_report_has_a_quality_section(two_reviewers, tmp_path):
+    from poutine_label.audit.report import build_report
+
+    result = build_report(two_reviewers, tmp_path / "report")
+    html = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    section = html[html.index('<section id="quality">') : html.index('<section id="gallery">')]
+    assert "8 verdict(s) on 4 caption(s) by alice, bob" in section and "0.467" in section
+    row = section[section.index('data-part="pedestrian"') :].split("</tr>")[0]
+    assert "62.5% [30.6, 86.3] (5/8)" in row and "75.0% [30.1, 95.4] (3/4)" in row  # overall, covla
+    assert result["frames"] == 0

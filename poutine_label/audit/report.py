@@ -2,7 +2,8 @@
 
 The report is one ``index.html`` with inline CSS, charts drawn as inline SVG (no JavaScript, no
 library, no network) and the images embedded as JPEG data URIs. It shows the summary (counts,
-yes-rates, meta-behaviours, flag rates per rule) and a gallery of flagged and sampled frames: the
+yes-rates, meta-behaviours, flag rates per rule), the quality the reviews measured
+(``poutine_label.review.quality``: accuracy per part with intervals, rule precision) and a gallery of flagged and sampled frames: the
 current front image with the expert future projected on it as dots, a bird's-eye plot of past and
 future, the explanation with its class mentions highlighted, the labels with what the trajectory
 suggests, and every flag.
@@ -31,6 +32,7 @@ from poutine_label.audit.queries import Filters, sample_captions
 from poutine_label.audit.rules import RULES, RULES_HASH, THRESHOLDS
 from poutine_label.audit.summary import summarize
 from poutine_label.errors import ConfigError
+from poutine_label.review.quality import quality_of_store
 from poutine_label.store import CaptionStore
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -121,6 +123,7 @@ def build_report(store: CaptionStore, out_dir: Path, options: ReportOptions | No
         .render(
             csp=CSP,
             summary=summary,
+            quality=quality_of_store(store),
             charts=_charts(summary),
             cards=cards,
             missing=images.missing,
