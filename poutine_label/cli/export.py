@@ -21,6 +21,7 @@ from poutine_label.cli.options import parse_kv, size_option
 from poutine_label.cli.output import emit_json, safe_text, stderr
 from poutine_label.export import Conditioning, export_grpo, export_sft, resolve_dataset
 from poutine_label.export.exporter import DEFAULT_CAPTION_SHARE, sft_summary_line
+from poutine_label.export.reviewed import ReviewPolicy
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Export training data for a Poutine-style planner.", no_args_is_help=True)
@@ -128,6 +129,18 @@ def sft(
     drop_flagged: Annotated[
         bool, typer.Option("--drop-flagged", help="do not use captions the audit flagged")
     ] = False,
+    drop_rejected: Annotated[
+        bool,
+        typer.Option(
+            "--drop-rejected", help="do not use captions a reviewer judged wrong (`poutine-label review`)"
+        ),
+    ] = False,
+    use_corrections: Annotated[
+        bool,
+        typer.Option(
+            "--use-corrections", help="train on the reviewers' corrected answers where they gave one"
+        ),
+    ] = False,
     reader_opt: ReaderOpt = None,
     max_size: MaxSize = "512x512",
     tokenizer: Tokenizer = None,
@@ -156,6 +169,7 @@ def sft(
             max_size=size_option(max_size, "--max-size"),
             drop_flagged=drop_flagged,
             tokenizer=tokenizer,
+            reviews=ReviewPolicy(drop_rejected=drop_rejected, use_corrections=use_corrections),
         )
     emit_json(summary)
     stderr().print(safe_text(sft_summary_line(summary), multiline=True))

@@ -27,6 +27,7 @@ from poutine_label.export.captions import CaptionIndex, matches_future
 from poutine_label.export.formats import FormatWriter, writer_class
 from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
 from poutine_label.export.lengths import LengthMeter
+from poutine_label.export.reviewed import ReviewPolicy, apply_reviews, count_used, reviews_line
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
@@ -134,6 +135,7 @@ def export_sft(
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
     drop_flagged: bool = False,
     tokenizer: str | None = None,
+    reviews: ReviewPolicy = ReviewPolicy(),
 ) -> dict[str, Any]:
     """SFT samples: chain of thought where a selected frame uses its caption, trajectory-only otherwise.
 
@@ -143,7 +145,8 @@ def export_sft(
     CoVLA) and ``caption_share`` of those carry their caption (the paper: 0.5), the others are
     trajectory-only samples of frames without one (:mod:`~poutine_label.export.selection`). With
     no store every sample is trajectory-only. Only the reader's training split is walked unless
-    ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged.
+    ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged;
+    ``reviews`` drops captions reviewers rejected or uses their corrections (:mod:`~.reviewed`).
     ``tokenizer`` (a local tokenizer or model folder) counts the samples' text tokens
     (:mod:`~poutine_label.export.lengths`).
     """
@@ -158,6 +161,7 @@ def export_sft(
     captions = (
         CaptionIndex.load(store, drop_flagged=drop_flagged) if store is not None else CaptionIndex.empty()
     )
+    reviewed = apply_reviews(captions, store, reviews)
     share = caption_share if store is not None else 0.0
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
@@ -195,6 +199,7 @@ def export_sft(
                 key = str(choice.frame.key)
                 if choice.use_caption:
                     sample = _built(stats, choice.frame, builder.cot, usable[key])
+                    count_used(reviewed, usable[key], sample)
                 else:
                     sample = _built(stats, choice.frame, builder.trajectory)
                 if sample is None:
@@ -246,6 +251,7 @@ def export_sft(
         "captions_stale": counts["captions_stale"],
         "caption_source": captions.source,
         "captions_superseded": captions.duplicates,
+        "reviews": reviewed,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,
         "issues": stats.issues,  # the first 20, each naming its file and record
@@ -311,7 +317,7 @@ def sft_summary_line(summary: dict[str, Any]) -> str:
             )
             + ")"
         )
-    return "\n".join(lines + [f"warning: {w}" for w in summary.get("warnings", [])])
+    return "\n".join(lines + reviews_line(summary) + [f"warning: {w}" for w in summary.get("warnings", [])])
 
 
 def export_grpo(

@@ -209,3 +209,67 @@ def load_reviews(store: CaptionStore, *, every: bool = False) -> list[Review]:
     names = [d[0] for d in cursor.description]
     where = f"{store.root}/reviews"
     return [review_from_row(dict(zip(names, r, strict=True)), where) for r in cursor.fetchall()]
+
+
+# The caption columns a verdict keeps as the caption's provenance (``caption_review``).
+CAPTION_COLUMNS = (
+    "caption_id",
+    "frame_key",
+    "dataset",
+    "split",
+    "category",
+    "answer_json",
+    "model",
+    "run_id",
+    "created_at",
+    "prompt_hash",
+    "schema_hash",
+)
+
+
+def caption_of(store: CaptionStore, caption_id: str) -> dict[str, Any]:
+    """The provenance columns of one caption and the rules that flag it now; a StoreError if absent."""
+    con = store.connect()
+    cursor = con.execute(
+        f"SELECT {', '.join(CAPTION_COLUMNS)} FROM captions WHERE caption_id = ?", [caption_id]
+    )
+    row = cursor.fetchone()
+    if row is None:
+        raise StoreError(f"{store.root}: no caption {caption_id[:80]!r}")
+    caption = dict(zip(CAPTION_COLUMNS, row, strict=True))
+    flags = con.execute("SELECT DISTINCT rule FROM flags WHERE caption_id = ? ORDER BY rule", [caption_id])
+    caption["flags"] = [r[0] for r in flags.fetchall()]
+    return caption
+
+
+def caption_review(
+    caption: dict[str, Any],
+    *,
+    reviewer: str,
+    session_id: str,
+    verdicts: dict[str, str],
+    corrected: Annotation | None = None,
+    note: str | None = None,
+    stratum: str | None = None,
+    reviewed_at: datetime | None = None,
+) -> Review:
+    """The verdict of ``reviewer`` on ``caption`` (a :func:`caption_of` row), strictly checked."""
+    return Review.model_validate(
+        {
+            **{k: caption[k] for k in ("caption_id", "frame_key", "dataset", "split", "category")},
+            "reviewer": reviewer,
+            "session_id": session_id,
+            "reviewed_at": reviewed_at or datetime.now(UTC),
+            "verdicts": verdicts,
+            "corrected": corrected,
+            "note": note or None,
+            "flags": list(caption.get("flags") or []),
+            "stratum": stratum,
+            "answer": _annotation(caption["answer_json"], "answer_json"),
+            "caption_model": caption.get("model"),
+            "caption_run_id": caption.get("run_id"),
+            "caption_created_at": caption.get("created_at"),
+            "prompt_hash": caption.get("prompt_hash"),
+            "schema_hash": caption.get("schema_hash"),
+        }
+    )
