@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from poutine_label.review.records import Review
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES, Annotation
+from poutine_label.store import CaptionStore
 
 T0 = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
 
@@ -39,3 +43,43 @@ def review(caption_id: str, reviewer: str, minutes: int = 0, **over: Any) -> Rev
         "schema_hash": "b2:s",
     }
     return Review.model_validate({**data, **over})
+
+
+SCRIPT_PAYLOAD = (
+    "<script>document.title='PWNED';window.__pwned='script';"
+    "document.documentElement.setAttribute('data-pwned','script')</script>"
+)
+IMG_PAYLOAD = (
+    "<img src=x onerror=\"window.__pwned='img';document.documentElement.setAttribute('data-pwned','img')\">"
+)
+HOSTILE_EXPLANATION = (
+    f"A pedestrian waits at the crossing. {SCRIPT_PAYLOAD} {IMG_PAYLOAD} The ego keeps its lane."
+)
+HOSTILE_CATEGORY = (
+    "<svg onload=\"window.__pwned='category'\"></svg><script>window.__pwned='category'</script>"
+)
+
+
+def hostile_demo_store(demo_dataset: Any, tmp_path: Path) -> CaptionStore:
+    """The demo data captioned by the scripted engine (a ``scripted_engine`` test), with markup in
+    every explanation and in the dataset's category strings, audited as a run audits."""
+    from poutine_label.pipeline import RunConfig, run
+
+    root = tmp_path / "data"
+    shutil.copytree(demo_dataset.root, root)
+    records = [json.loads(line) for line in (root / "frames.jsonl").read_text().splitlines()]
+    for rec in records:
+        rec["category"] = HOSTILE_CATEGORY
+    (root / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    store_dir = tmp_path / "store"
+    run(
+        RunConfig(
+            dataset="frames-jsonl",
+            root=root,
+            store=store_dir,
+            engine="scripted",
+            model="scripted-model",
+            engine_options={"explanation": HOSTILE_EXPLANATION, "yes": "pedestrian,traffic_element"},
+        )
+    )
+    return CaptionStore.open(store_dir)

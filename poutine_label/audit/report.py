@@ -53,9 +53,10 @@ class ReportOptions:
     dataset: str | None = None
 
 
-def _environment() -> jinja2.Environment:
+def template_environment(*folders: Path) -> jinja2.Environment:
+    """Autoescaped templates of ``folders`` and this package's (the review page shares its macros)."""
     return jinja2.Environment(
-        loader=jinja2.FileSystemLoader(TEMPLATES),
+        loader=jinja2.FileSystemLoader([*folders, TEMPLATES]),
         autoescape=True,
         undefined=jinja2.StrictUndefined,
         trim_blocks=True,
@@ -78,7 +79,8 @@ def gallery_captions(store: CaptionStore, options: ReportOptions) -> list[dict[s
     return flagged[:n_flagged] + clean[: limit - n_flagged]
 
 
-def _card(caption: dict[str, Any], images: ReportImages) -> dict[str, Any]:
+def frame_card(caption: dict[str, Any], images: ReportImages) -> dict[str, Any]:
+    """What the page shows of one caption (``figures.html.jinja`` and the labels)."""
     checks = caption["checks"]
     by_rule = {c["rule"]: c for c in checks}
 
@@ -116,9 +118,9 @@ def build_report(store: CaptionStore, out_dir: Path, options: ReportOptions | No
     out_dir = Path(out_dir)
     summary = summarize(store)
     images = ReportImages(store, options.root, options.dataset)
-    cards = [_card(c, images) for c in gallery_captions(store, options)]
+    cards = [frame_card(c, images) for c in gallery_captions(store, options)]
     html = (
-        _environment()
+        template_environment()
         .get_template("report.html.jinja")
         .render(
             csp=CSP,

@@ -17,6 +17,7 @@ from poutine_label.cli.demo import demo_command
 from poutine_label.cli.errors import EXIT_INTERRUPTED, report_exception
 from poutine_label.cli.output import safe_text
 from poutine_label.cli.prompt import prompt_command
+from poutine_label.cli.review import review_command
 from poutine_label.cli.run import run_command
 from poutine_label.cli.score import score_command
 from poutine_label.store import StoreWarning
@@ -95,6 +96,7 @@ app.command("run")(run_command)
 app.command("prompt")(prompt_command)
 app.command("demo")(demo_command)
 app.command("score")(score_command)
+app.command("review")(review_command)
 app.add_typer(datasets.app, name="datasets")
 app.add_typer(engines.app, name="engines")
 app.add_typer(inspect.app, name="inspect")

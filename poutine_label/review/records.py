@@ -158,9 +158,9 @@ def review_from_row(row: dict[str, Any], where: str) -> Review:
             p: row[f"verdict_{p}"] for p in REVIEW_PARTS if row.get(f"verdict_{p}") is not None
         }
         data["flags"] = list(row.get("flags") or [])
-        data["answer"] = _annotation(row.get("answer_json"), "answer_json")
+        data["answer"] = stored_answer(row.get("answer_json"), "answer_json")
         corrected = row.get("corrected_json")
-        data["corrected"] = None if corrected is None else _annotation(corrected, "corrected_json")
+        data["corrected"] = None if corrected is None else stored_answer(corrected, "corrected_json")
         review = Review.model_validate(data)
     except (pydantic.ValidationError, ValueError, TypeError) as exc:
         first = exc.errors()[0] if isinstance(exc, pydantic.ValidationError) else None
@@ -173,7 +173,8 @@ def review_from_row(row: dict[str, Any], where: str) -> Review:
     return review
 
 
-def _annotation(text: Any, column: str) -> Annotation:
+def stored_answer(text: Any, column: str = "answer_json") -> Annotation:
+    """An answer stored as JSON text, validated as a model's answer is (a ValueError if refused)."""
     if not isinstance(text, str):
         raise ValueError(f"{column} is not text")
     checked = validate_answer(text)
@@ -265,7 +266,7 @@ def caption_review(
             "note": note or None,
             "flags": list(caption.get("flags") or []),
             "stratum": stratum,
-            "answer": _annotation(caption["answer_json"], "answer_json"),
+            "answer": stored_answer(caption["answer_json"], "answer_json"),
             "caption_model": caption.get("model"),
             "caption_run_id": caption.get("run_id"),
             "caption_created_at": caption.get("created_at"),
