@@ -61,7 +61,8 @@ MAX_BODY_BYTES = 64 * 1024
 SECURITY_HEADERS = {
     "Content-Security-Policy": REVIEW_CSP,
     "X-Content-Type-Options": "nosniff",
-    "Referrer-Policy": "no-referrer",
+    # not no-referrer: under it Chromium posts forms with "Origin: null", which the guard refuses
+    "Referrer-Policy": "same-origin",
     "Cache-Control": "no-store",
 }
 Scope = MutableMapping[str, Any]
