@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -13,8 +14,10 @@ import httpx
 import pytest
 from review_fixtures import HOSTILE_CATEGORY, SCRIPT_PAYLOAD, hostile_demo_store
 from starlette.testclient import TestClient
+from typer.testing import CliRunner
 
 from poutine_label.audit.images import ReportImages
+from poutine_label.cli.main import app
 from poutine_label.review.draw import draw_captions
 from poutine_label.review.records import load_reviews
 from poutine_label.review.server import REVIEW_CSP, Session, build_app
@@ -149,3 +152,36 @@ def test_a_killed_server_keeps_every_acknowledged_verdict(store, scripted_site):
         proc.wait(timeout=30)
     (stored,) = load_reviews(store)
     assert stored.reviewer == "bob" and stored.verdicts == {"speed": "right"}
+
+
+def test_the_command_has_help_and_refuses_bad_options_in_one_line(store):
+    runner = CliRunner()
+    for command in (["review"], ["inspect", "quality"]):
+        shown = runner.invoke(app, [*command, "--help"], env={"NO_COLOR": "1", "COLUMNS": "120"})
+        assert shown.exit_code == 0 and "Usage" in shown.output
+    root = str(store.root)
+    bad_rule = runner.invoke(app, ["review", "--store", root, "--flags", "nope", "--reviewer", "alice"])
+    assert bad_rule.exit_code != 0 and "unknown rule 'nope'" in bad_rule.output
+    wildcard = runner.invoke(app, ["review", "--store", root, "--host", "0.0.0.0", "--reviewer", "alice"])
+    assert wildcard.exit_code != 0 and "binds every address" in wildcard.output
+    bad_name = runner.invoke(app, ["review", "--store", root, "--reviewer", "a b"])
+    assert bad_name.exit_code != 0 and "pass --reviewer NAME" in bad_name.output
+
+
+def test_the_reviews_views_answer_read_only_sql(client, store):
+    c, _ = client
+    c.post("/item/0", data={"v-speed": "wrong", "fix-speed": "accelerate"}, headers=ORIGIN)
+    out = CliRunner().invoke(
+        app,
+        [
+            "inspect",
+            "sql",
+            "SELECT reviewer, verdict_speed FROM reviews",
+            "--store",
+            str(store.root),
+            "--format",
+            "json",
+        ],
+    )
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout) == [{"reviewer": "alice", "verdict_speed": "wrong"}]

@@ -28,6 +28,7 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from poutine_label.answers import validate_answer
+from poutine_label.columns import MAX_TEXT_CHARS
 from poutine_label.errors import StoreError
 from poutine_label.hashing import content_hash
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES, Annotation
@@ -39,6 +40,8 @@ PartVerdict = Literal["right", "wrong"]
 REVIEWER_PATTERN = r"^[A-Za-z0-9_.@\-]{1,64}$"
 NOTE_MAX_CHARS = 4000
 SHORT = Annotated[str, Field(max_length=400)]
+# a dataset's category is text up to MAX_TEXT_CHARS (``columns.py``); the stratum names it
+CATEGORY = Annotated[str, Field(max_length=MAX_TEXT_CHARS + 400)]
 
 
 class Review(BaseModel):
@@ -50,7 +53,7 @@ class Review(BaseModel):
     frame_key: SHORT
     dataset: SHORT
     split: SHORT
-    category: SHORT | None = None
+    category: CATEGORY | None = None
     reviewer: str = Field(pattern=REVIEWER_PATTERN)
     session_id: str = Field(pattern=REVIEWER_PATTERN)
     reviewed_at: datetime
@@ -58,7 +61,7 @@ class Review(BaseModel):
     corrected: Annotation | None = None
     note: str | None = Field(default=None, max_length=NOTE_MAX_CHARS)
     flags: list[SHORT] = Field(default_factory=list)
-    stratum: SHORT | None = None
+    stratum: CATEGORY | None = None
     answer: Annotation
     caption_model: SHORT | None = None
     caption_run_id: SHORT | None = None
