@@ -2,7 +2,8 @@
 
 The report is one ``index.html`` with inline CSS, charts drawn as inline SVG (no JavaScript, no
 library, no network) and the images embedded as JPEG data URIs. It shows the summary (counts,
-yes-rates, meta-behaviours, flag rates per rule) and a gallery of flagged and sampled frames: the
+yes-rates, meta-behaviours, flag rates per rule), the quality the reviews measured
+(``poutine_label.review.quality``: accuracy per part with intervals, rule precision) and a gallery of flagged and sampled frames: the
 current front image with the expert future projected on it as dots, a bird's-eye plot of past and
 future, the explanation with its class mentions highlighted, the labels with what the trajectory
 suggests, and every flag.
@@ -31,6 +32,7 @@ from poutine_label.audit.queries import Filters, sample_captions
 from poutine_label.audit.rules import RULES, RULES_HASH, THRESHOLDS
 from poutine_label.audit.summary import summarize
 from poutine_label.errors import ConfigError
+from poutine_label.review.quality import quality_of_store
 from poutine_label.store import CaptionStore
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -51,9 +53,10 @@ class ReportOptions:
     dataset: str | None = None
 
 
-def _environment() -> jinja2.Environment:
+def template_environment(*folders: Path) -> jinja2.Environment:
+    """Autoescaped templates of ``folders`` and this package's (the review page shares its macros)."""
     return jinja2.Environment(
-        loader=jinja2.FileSystemLoader(TEMPLATES),
+        loader=jinja2.FileSystemLoader([*folders, TEMPLATES]),
         autoescape=True,
         undefined=jinja2.StrictUndefined,
         trim_blocks=True,
@@ -76,7 +79,8 @@ def gallery_captions(store: CaptionStore, options: ReportOptions) -> list[dict[s
     return flagged[:n_flagged] + clean[: limit - n_flagged]
 
 
-def _card(caption: dict[str, Any], images: ReportImages) -> dict[str, Any]:
+def frame_card(caption: dict[str, Any], images: ReportImages) -> dict[str, Any]:
+    """What the page shows of one caption (``figures.html.jinja`` and the labels)."""
     checks = caption["checks"]
     by_rule = {c["rule"]: c for c in checks}
 
@@ -114,13 +118,14 @@ def build_report(store: CaptionStore, out_dir: Path, options: ReportOptions | No
     out_dir = Path(out_dir)
     summary = summarize(store)
     images = ReportImages(store, options.root, options.dataset)
-    cards = [_card(c, images) for c in gallery_captions(store, options)]
+    cards = [frame_card(c, images) for c in gallery_captions(store, options)]
     html = (
-        _environment()
+        template_environment()
         .get_template("report.html.jinja")
         .render(
             csp=CSP,
             summary=summary,
+            quality=quality_of_store(store),
             charts=_charts(summary),
             cards=cards,
             missing=images.missing,

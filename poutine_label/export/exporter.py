@@ -27,6 +27,7 @@ from poutine_label.export.captions import CaptionIndex, matches_future
 from poutine_label.export.formats import FormatWriter, writer_class
 from poutine_label.export.images import EXPORT_MAX_SIZE, ImageWriter
 from poutine_label.export.lengths import LengthMeter
+from poutine_label.export.reviewed import ReviewPolicy, apply_reviews, count_used, reviews_line
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import PAPER_CAPTION_SHARE, held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
@@ -130,6 +131,7 @@ class _SftWalk:
     fraction: float
     share: float | None  # None: the default share (selection.default_caption_share)
     seed: int
+    reviewed: dict[str, Any]  # what the reviews did to the captions (export.reviewed)
     counts: Counter[str] = field(default_factory=Counter)
     pool_keys_captioned: set[str] = field(default_factory=set)
     datasets: set[str] = field(default_factory=set)
@@ -167,7 +169,9 @@ class _SftWalk:
         counts["all_captioned"] += 1 if self.share is None and selection.caption_share == 1 else 0
         for choice in selection:
             if choice.use_caption:
-                sample = _built(self.stats, choice.frame, self.builder.cot, usable[str(choice.frame.key)])
+                caption = usable[str(choice.frame.key)]
+                sample = _built(self.stats, choice.frame, self.builder.cot, caption)
+                count_used(self.reviewed, caption, sample)
             else:
                 sample = _built(self.stats, choice.frame, self.builder.trajectory)
             if sample is None:
@@ -231,6 +235,7 @@ class _SftWalk:
             "captions_stale": counts["captions_stale"],
             "caption_source": self.captions.source,
             "captions_superseded": self.captions.duplicates,
+            "reviews": self.reviewed,
             "images": len(self.builder.images.paths),
             "reader_issues": self.stats.reader_issues,
             "issues": self.stats.issues,  # the first 20, each naming its file and record
@@ -257,6 +262,7 @@ def export_sft(
     max_size: tuple[int, int] = EXPORT_MAX_SIZE,
     drop_flagged: bool = False,
     tokenizer: str | None = None,
+    reviews: ReviewPolicy = ReviewPolicy(),
 ) -> dict[str, Any]:
     """SFT samples: chain of thought where a selected frame uses its caption, trajectory-only otherwise.
 
@@ -267,7 +273,8 @@ def export_sft(
     caption in a scenario whose every pool frame has one: ``selection.default_caption_share``), the others are
     trajectory-only samples of frames without one (:mod:`~poutine_label.export.selection`). With
     no store every sample is trajectory-only. Only the reader's training split is walked unless
-    ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged.
+    ``splits`` says otherwise. ``drop_flagged`` leaves out captions the audit flagged;
+    ``reviews`` drops captions reviewers rejected or uses their corrections (:mod:`~.reviewed`).
     ``tokenizer`` (a local tokenizer or model folder) counts the samples' text tokens
     (:mod:`~poutine_label.export.lengths`).
     """
@@ -283,6 +290,7 @@ def export_sft(
     captions = (
         CaptionIndex.load(store, drop_flagged=drop_flagged) if store is not None else CaptionIndex.empty()
     )
+    reviewed = apply_reviews(captions, store, reviews)
     share = caption_share if store is not None else 0.0
     chosen_splits = choose_splits(reader, splits, TRAIN_SPLITS)
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
@@ -297,6 +305,7 @@ def export_sft(
         fraction,
         share,
         seed,
+        reviewed,
     )
     try:
         for scenario, frames in scenario_groups(reader, chosen_splits, stats):
@@ -373,7 +382,7 @@ def sft_summary_line(summary: dict[str, Any]) -> str:
             )
             + ")"
         )
-    return "\n".join(lines + [f"warning: {w}" for w in summary.get("warnings", [])])
+    return "\n".join(lines + reviews_line(summary) + [f"warning: {w}" for w in summary.get("warnings", [])])
 
 
 def export_grpo(
