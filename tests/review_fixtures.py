@@ -60,7 +60,13 @@ HOSTILE_CATEGORY = (
 )
 
 
-def hostile_demo_store(demo_dataset: Any, tmp_path: Path) -> CaptionStore:
+def hostile_demo_store(
+    demo_dataset: Any,
+    tmp_path: Path,
+    *,
+    category: str = HOSTILE_CATEGORY,
+    explanation: str = HOSTILE_EXPLANATION,
+) -> CaptionStore:
     """The demo data captioned by the scripted engine (a ``scripted_engine`` test), with markup in
     every explanation and in the dataset's category strings, audited as a run audits."""
     from poutine_label.pipeline import RunConfig, run
@@ -69,7 +75,7 @@ def hostile_demo_store(demo_dataset: Any, tmp_path: Path) -> CaptionStore:
     shutil.copytree(demo_dataset.root, root)
     records = [json.loads(line) for line in (root / "frames.jsonl").read_text().splitlines()]
     for rec in records:
-        rec["category"] = HOSTILE_CATEGORY
+        rec["category"] = category
     (root / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     store_dir = tmp_path / "store"
     run(
@@ -79,7 +85,7 @@ def hostile_demo_store(demo_dataset: Any, tmp_path: Path) -> CaptionStore:
             store=store_dir,
             engine="scripted",
             model="scripted-model",
-            engine_options={"explanation": HOSTILE_EXPLANATION, "yes": "pedestrian,traffic_element"},
+            engine_options={"explanation": explanation, "yes": "pedestrian,traffic_element"},
         )
     )
     return CaptionStore.open(store_dir)

@@ -30,11 +30,10 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image
+from review_fixtures import hostile_demo_store
 
 from poutine_label.audit.report import CSP, ReportOptions, build_report
 from poutine_label.geometry import camera_from_json
-from poutine_label.pipeline import RunConfig, run
-from poutine_label.store import CaptionStore
 
 CHROMIUM = Path("/usr/bin/chromium")
 REQUIRE = os.environ.get("POUTINE_LABEL_REQUIRE_BROWSER", "") not in ("", "0")
@@ -223,24 +222,7 @@ def browser(tmp_path):
 @pytest.fixture
 def report(demo_dataset, tmp_path, scripted_engine):
     """A real store from the scripted engine on the demo data, with injected text, and its report."""
-    root = tmp_path / "data"
-    shutil.copytree(demo_dataset.root, root)
-    records = [json.loads(line) for line in (root / "frames.jsonl").read_text().splitlines()]
-    for rec in records:
-        rec["category"] = CATEGORY
-    (root / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
-    store_dir = tmp_path / "store"
-    run(
-        RunConfig(
-            dataset="frames-jsonl",
-            root=root,
-            store=store_dir,
-            engine="scripted",
-            model="scripted-model",
-            engine_options={"explanation": EXPLANATION, "yes": "pedestrian,traffic_element"},
-        )
-    )
-    store = CaptionStore.open(store_dir)
+    store = hostile_demo_store(demo_dataset, tmp_path, category=CATEGORY, explanation=EXPLANATION)
     result = build_report(store, tmp_path / "report", ReportOptions(limit=6))
     assert result["frames"] == 6 and result["images_missing"] == 0
     return store, Path(result["file"])
