@@ -1,4 +1,11 @@
-"""The root command: wires the command groups and maps errors to exit codes (see ``errors.py``)."""
+"""The root command: wires the command groups and maps errors to exit codes (see ``errors.py``).
+
+Each command's module is imported only when that command runs (``lazy.py``): ``--help`` and
+``--version`` load Typer and Rich, not DuckDB, Arrow, SciPy, the plugins or a model stack.
+To register a command, add a :class:`LazyCommand` row to :data:`COMMANDS`: its name, where its
+Typer app or command function lives (``"module:attribute"``) and the one line ``--help`` shows
+(the first line of the command's own help; ``tests/test_cli_startup.py`` checks they agree).
+"""
 
 from __future__ import annotations
 
@@ -12,14 +19,8 @@ import typer
 from typer.core import TyperGroup
 
 from poutine_label import __version__
-from poutine_label.cli import datasets, engines, export, inspect, store
-from poutine_label.cli.demo import demo_command
-from poutine_label.cli.errors import EXIT_INTERRUPTED, report_exception
+from poutine_label.cli.lazy import LazyCommand, LazyCommands
 from poutine_label.cli.output import safe_text
-from poutine_label.cli.prompt import prompt_command
-from poutine_label.cli.run import run_command
-from poutine_label.cli.score import score_command
-from poutine_label.store import StoreWarning
 
 if TYPE_CHECKING:
     # typer vendors click and does not re-export the base Context that TyperGroup.invoke takes
@@ -34,6 +35,8 @@ def one_line_store_warnings() -> Iterator[None]:
     previous = warnings.showwarning
 
     def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
+        from poutine_label.store import StoreWarning  # a warning's first show, not every start-up
+
         if issubclass(category, StoreWarning):
             print(f"warning: {safe_text(message)}", file=sys.stderr)
         else:
@@ -46,8 +49,64 @@ def one_line_store_warnings() -> Iterator[None]:
         warnings.showwarning = previous
 
 
+COMMANDS = (
+    LazyCommand(
+        "run",
+        "poutine_label.cli.run:run_command",
+        "Caption every annotation frame of a dataset and store the validated answers.",
+    ),
+    LazyCommand(
+        "prompt",
+        "poutine_label.cli.prompt:prompt_command",
+        "Print the system prompt and user turn of one frame, each image's token count and the total.",
+    ),
+    LazyCommand(
+        "demo",
+        "poutine_label.cli.demo:demo_command",
+        "Write demo data and a tiny RANDOMLY INITIALISED Qwen2.5-VL, then print the commands to run.",
+    ),
+    LazyCommand(
+        "score",
+        "poutine_label.cli.score:score_command",
+        "RFS (official algorithm) and ADE@3s/5s against the top-rated trajectory, per category and overall.",
+    ),
+    LazyCommand(
+        "datasets",
+        "poutine_label.cli.datasets:app",
+        "Dataset reader plugins: list them, dump a dataset's frames.",
+    ),
+    LazyCommand("engines", "poutine_label.cli.engines:app", "Inference engine plugins."),
+    LazyCommand("inspect", "poutine_label.cli.inspect:app", "Audit the captions of a store."),
+    LazyCommand(
+        "export", "poutine_label.cli.export:app", "Export training data for a Poutine-style planner."
+    ),
+    LazyCommand("store", "poutine_label.cli.store:app", "Maintain a caption store."),
+)
+
+
 class PoutineGroup(TyperGroup):
-    """Turns library errors into one-line messages with a next step and a documented exit code."""
+    """Turns library errors into one-line messages with a next step and a documented exit code;
+    resolves the commands of :data:`COMMANDS` on first use."""
+
+    def __init__(self, **attrs: Any) -> None:
+        super().__init__(**attrs)
+        self.commands = LazyCommands(self.commands, COMMANDS)
+        self._listing = False
+
+    def list_commands(self, ctx: ClickContext) -> list[str]:
+        return list(self.commands)
+
+    def get_command(self, ctx: ClickContext, cmd_name: str) -> Any:
+        if self._listing and isinstance(self.commands, LazyCommands):
+            return self.commands.listed(cmd_name)
+        return self.commands.get(cmd_name)
+
+    def format_help(self, ctx: ClickContext, formatter: Any) -> None:
+        self._listing = True  # the command list shows each row's help line; nothing is imported
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
 
     def invoke(self, ctx: ClickContext) -> Any:
         try:
@@ -58,11 +117,15 @@ class PoutineGroup(TyperGroup):
         except BrokenPipeError:  # stdout closed early (| head): not an error
             raise typer.Exit(0) from None
         except KeyboardInterrupt:
+            from poutine_label.cli.errors import EXIT_INTERRUPTED
+
             typer.echo(
                 "interrupted: finished captions are stored; re-run the same command to resume", err=True
             )
             raise typer.Exit(EXIT_INTERRUPTED) from None
         except Exception as exc:
+            from poutine_label.cli.errors import report_exception  # it imports the store
+
             raise typer.Exit(report_exception(exc)) from None
 
 
@@ -89,17 +152,6 @@ def root(
     ),
 ) -> None:
     """poutine-label."""
-
-
-app.command("run")(run_command)
-app.command("prompt")(prompt_command)
-app.command("demo")(demo_command)
-app.command("score")(score_command)
-app.add_typer(datasets.app, name="datasets")
-app.add_typer(engines.app, name="engines")
-app.add_typer(inspect.app, name="inspect")
-app.add_typer(export.app, name="export")
-app.add_typer(store.app, name="store")
 
 
 def main() -> None:
