@@ -422,3 +422,61 @@ def test_report_survives_a_run_record_with_wrong_field_types(runner, store, tmp_
         assert json.loads(result.stdout)["images_missing"] == 6 and "has no dataset record" in result.stderr
     else:  # or the store refuses the record, in one line naming it
         assert result.exit_code == 3 and record.name in result.stderr
+
+
+def test_flags_and_sample_show_one_page_and_stream_every_row(runner, store, monkeypatch):
+    monkeypatch.setattr("poutine_label.cli.inspect.PAGE_ROWS", 4)
+    monkeypatch.setattr("poutine_label.audit.queries.BATCH_ROWS", 3)  # several record batches
+    every = json.loads(invoke(runner, "flags", "--store", store, "--format", "json").stdout)
+    assert every["total"] == 10 and len(every["flags"]) == 10
+    lines = invoke(runner, "flags", "--store", store, "--format", "jsonl").stdout.splitlines()
+    assert [json.loads(line) for line in lines] == every["flags"]
+    page = invoke(runner, "flags", "--store", store)
+    assert page.exit_code == 0
+    shown = {f["caption_id"] for f in every["flags"][:4]}
+    later = {f["caption_id"] for f in every["flags"][4:]} - shown
+    assert later and all(c in page.stdout for c in shown) and not any(c in page.stdout for c in later)
+    assert "rows 1-4 of 10 flag(s)" in page.stderr and "--offset 4" in page.stderr
+    pages = [
+        json.loads(line)
+        for offset in (0, 4, 8)
+        for line in invoke(
+            runner, "flags", "--store", store, "--format", "jsonl", "--limit", 4, "--offset", offset
+        ).stdout.splitlines()
+    ]
+    assert pages == every["flags"]
+    last = invoke(runner, "flags", "--store", store, "--offset", 8)
+    assert "rows 9-10 of 10" in last.stderr and "--offset" not in last.stderr
+
+    drawn = [
+        json.loads(line)
+        for line in invoke(
+            runner, "sample", "--store", store, "--seed", 3, "--format", "jsonl"
+        ).stdout.splitlines()
+    ]
+    assert len(drawn) == CaptionStore.open(store).count("current_captions") > 4
+    head = json.loads(
+        invoke(runner, "sample", "--store", store, "--seed", 3, "-n", 2, "--format", "json").stdout
+    )
+    assert head == drawn[:2]
+    second = invoke(runner, "sample", "--store", store, "--seed", 3, "--offset", 4)
+    assert f"rows 5-{min(8, len(drawn))} of {len(drawn)} matching" in second.stderr
+    assert drawn[4]["frame_key"] in second.stdout and drawn[0]["frame_key"] not in second.stdout
+
+
+def test_sample_rows_read_in_batches_are_the_rows_duckdb_returns(store, monkeypatch):
+    from poutine_label.audit.queries import CAPTION_FIELDS, iter_samples
+
+    monkeypatch.setattr("poutine_label.audit.queries.BATCH_ROWS", 2)
+    opened = CaptionStore.open(store)
+    rows = list(iter_samples(opened, limit=None, seed=None))
+    cursor = opened.connect().execute(
+        f"SELECT {', '.join(CAPTION_FIELDS)} FROM current_captions ORDER BY frame_key, caption_id"
+    )
+    expected = [dict(zip(CAPTION_FIELDS, row, strict=True)) for row in cursor.fetchall()]
+    assert len(rows) == len(expected) > 2
+    for got, want in zip(rows, expected, strict=True):
+        assert {k: got[k] for k in CAPTION_FIELDS if k != "redo"} == {
+            k: v for k, v in want.items() if k != "redo"
+        }
+        assert got["checks"] and got["redo"] == (want["redo"] or 0)

@@ -3,18 +3,26 @@
 Everything reads the store's views (``poutine_label.store``); the CLI only formats. By default the
 current caption of each frame is used (``current_captions``); ``all_attempts`` includes captions
 a re-label replaced.
+
+``inspect sample`` and ``inspect flags`` read in record batches (:func:`iter_samples`,
+:func:`iter_flags`): one page, or every row streamed, in memory that does not grow with the store.
+The ``ORDER BY ... LIMIT`` of a page is DuckDB's top-N (it keeps N rows, not the store).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 from poutine_label.audit.rules import RULES
 from poutine_label.errors import ConfigError
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore
+from poutine_label.store import CaptionStore, arrow_batches, fetch_row
+
+PAGE_ROWS = 50  # what a person reads at once: inspect flags and sample show one page by default
+BATCH_ROWS = 1024
 
 CAPTION_FIELDS = (
     "caption_id",
@@ -170,25 +178,106 @@ class Filters:
         return "captions" if self.all_attempts else "current_captions"
 
 
+def _batches(con: Any, sql: str, params: list[Any]) -> Iterator[list[dict[str, Any]]]:
+    for batch in arrow_batches(con, sql, params, BATCH_ROWS):
+        if batch.num_rows:
+            yield batch.to_pylist()
+
+
+def _page(limit: int | None, offset: int) -> tuple[str, list[Any]]:
+    """``LIMIT ? OFFSET ?`` (no limit: every row from ``offset``)."""
+    return (" LIMIT ?" if limit is not None else "") + " OFFSET ?", [
+        *([limit] if limit is not None else []),
+        offset,
+    ]
+
+
+def _sample_sql(filters: Filters, seed: int | None) -> tuple[str, list[Any]]:
+    where, params = filters.where()
+    order = "c.frame_key, c.caption_id" if seed is None else "md5(c.caption_id || ?::VARCHAR), c.caption_id"
+    sql = f"SELECT {', '.join('c.' + f for f in CAPTION_FIELDS)} FROM {filters.view} c WHERE {where} ORDER BY {order}"
+    return sql, [*params, *([] if seed is None else [seed])]
+
+
+def count_samples(store: CaptionStore, filters: Filters | None = None) -> int:
+    """How many captions match the filters (the total a page of ``inspect sample`` is out of)."""
+    filters = filters or Filters()
+    where, params = filters.where()
+    return int(fetch_row(store.connect(), f"SELECT count(*) FROM {filters.view} c WHERE {where}", params)[0])
+
+
+def iter_samples(
+    store: CaptionStore,
+    *,
+    limit: int | None,
+    offset: int = 0,
+    seed: int | None = 0,
+    filters: Filters | None = None,
+) -> Iterator[dict[str, Any]]:
+    """Captions matching the filters, in a seeded random order (``seed=None``: by frame key), from
+    ``offset`` on, at most ``limit`` (None: all), with their checks: read a batch at a time."""
+    con, checks_con = store.connect(), store.connect()  # one streams the rows, one reads their checks
+    sql, params = _sample_sql(filters or Filters(), seed)
+    page, page_params = _page(limit, offset)
+    for rows in _batches(con, sql + page, [*params, *page_params]):
+        checks = checks_of(checks_con, [r["caption_id"] for r in rows])
+        for row in rows:
+            row["redo"] = row["redo"] or 0
+            row["checks"] = checks.get(row["caption_id"], [])
+            row["flags"] = [c["rule"] for c in row["checks"] if c["status"] == "flag"]
+            yield row
+
+
 def sample_captions(
     store: CaptionStore, n: int = 10, *, seed: int | None = 0, filters: Filters | None = None
 ) -> list[dict[str, Any]]:
     """``n`` captions matching the filters: a seeded random draw (``seed=None``: by frame key)."""
-    filters = filters or Filters()
-    con = store.connect()
-    where, params = filters.where()
-    order = "c.frame_key, c.caption_id" if seed is None else "md5(c.caption_id || ?::VARCHAR)"
-    sql = (
-        f"SELECT {', '.join('c.' + f for f in CAPTION_FIELDS)} FROM {filters.view} c "
-        f"WHERE {where} ORDER BY {order} LIMIT ?"
+    return list(iter_samples(store, limit=n, seed=seed, filters=filters))
+
+
+@dataclass(frozen=True)
+class FlagQuery:
+    """Which flags ``inspect flags`` lists: of the current captions (every attempt with
+    ``all_attempts``), of one rule, of one severity."""
+
+    rule: str | None = None
+    severity: str | None = None
+    all_attempts: bool = False
+
+    def where(self) -> tuple[str, list[Any]]:
+        view = "captions" if self.all_attempts else "current_captions"
+        clauses, params = [f"f.caption_id IN (SELECT caption_id FROM {view})"], []
+        if self.rule is not None:
+            clauses.append("f.rule = ?")
+            params.append(self.rule)
+        if self.severity is not None:
+            clauses.append("f.severity = ?")
+            params.append(self.severity)
+        return " AND ".join(clauses), params
+
+
+def flag_counts(store: CaptionStore, query: FlagQuery) -> dict[str, int]:
+    """Flags per rule (one grouped query)."""
+    where, params = query.where()
+    rows = store.connect().execute(
+        f"SELECT f.rule, count(*) FROM flags f WHERE {where} GROUP BY 1 ORDER BY 1", params
     )
-    rows = _records(con, sql, [*params, *([] if seed is None else [seed]), n])
-    checks = checks_of(con, [r["caption_id"] for r in rows])
-    for row in rows:
-        row["redo"] = row["redo"] or 0
-        row["checks"] = checks.get(row["caption_id"], [])
-        row["flags"] = [c["rule"] for c in row["checks"] if c["status"] == "flag"]
-    return rows
+    return {rule: int(n) for rule, n in rows.fetchall()}
+
+
+def iter_flags(
+    store: CaptionStore, query: FlagQuery, *, limit: int | None, offset: int = 0
+) -> Iterator[dict[str, Any]]:
+    """The flags, by rule, frame and caption, from ``offset`` on, at most ``limit`` (None: all)."""
+    where, params = query.where()
+    page, page_params = _page(limit, offset)
+    sql = (
+        "SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, c.speed, c.command, f.audit_id "
+        f"FROM flags f JOIN captions c USING (caption_id) WHERE {where} "
+        "ORDER BY f.rule, f.frame_key, f.caption_id" + page
+    )
+    for rows in _batches(store.connect(), sql, [*params, *page_params]):
+        yield from rows
 
 
 def list_flags(
@@ -197,29 +286,12 @@ def list_flags(
     rule: str | None = None,
     severity: str | None = None,
     limit: int | None = None,
+    offset: int = 0,
     all_attempts: bool = False,
 ) -> dict[str, Any]:
     """Flags of the current captions (every attempt with ``all_attempts``), grouped by rule."""
-    con = store.connect()
-    view = "captions" if all_attempts else "current_captions"
-    clauses, params = [f"f.caption_id IN (SELECT caption_id FROM {view})"], []
-    if rule is not None:
-        clauses.append("f.rule = ?")
-        params.append(rule)
-    if severity is not None:
-        clauses.append("f.severity = ?")
-        params.append(severity)
-    where = " AND ".join(clauses)
-    counts = dict(
-        con.execute(
-            f"SELECT f.rule, count(*) FROM flags f WHERE {where} GROUP BY 1 ORDER BY 1", params
-        ).fetchall()
-    )
-    rows = _records(
-        con,
-        "SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, c.speed, c.command, f.audit_id "
-        f"FROM flags f JOIN captions c USING (caption_id) WHERE {where} "
-        "ORDER BY f.rule, f.frame_key, f.caption_id" + (" LIMIT ?" if limit is not None else ""),
-        [*params, *([limit] if limit is not None else [])],
-    )
-    return {"counts": {k: int(v) for k, v in counts.items()}, "flags": rows}
+    query = FlagQuery(rule, severity, all_attempts)
+    return {
+        "counts": flag_counts(store, query),
+        "flags": list(iter_flags(store, query, limit=limit, offset=offset)),
+    }

@@ -8,24 +8,67 @@ from __future__ import annotations
 
 import secrets
 import sys
+from collections.abc import Iterable
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from poutine_label.audit.flags import audit_store
-from poutine_label.audit.queries import Filters, list_flags, sample_captions, show_frame
+from poutine_label.audit.queries import (
+    PAGE_ROWS,
+    Filters,
+    FlagQuery,
+    count_samples,
+    flag_counts,
+    iter_flags,
+    iter_samples,
+    show_frame,
+)
 from poutine_label.audit.report import GALLERIES, ReportOptions, build_report
 from poutine_label.audit.rules import RULES
 from poutine_label.audit.sql import run_query
 from poutine_label.audit.summary import summarize
-from poutine_label.cli.output import OutputFormat, emit_json, safe_text, stderr, stdout, table
+from poutine_label.cli.output import (
+    OutputFormat,
+    emit_json,
+    emit_json_line,
+    json_text,
+    safe_text,
+    stderr,
+    stdout,
+    table,
+)
 from poutine_label.store import CaptionStore
 
 app = typer.Typer(help="Audit the captions of a store.", no_args_is_help=True)
 
 StoreOpt = Annotated[Path, typer.Option("--store", help="caption store folder")]
 FormatOpt = Annotated[OutputFormat, typer.Option("--format", help="table or json")]
+
+
+class ListFormat(StrEnum):
+    """A listing's output: one page as a table, or every row (unless ``--limit``) as JSON or JSON Lines."""
+
+    table = "table"
+    json = "json"
+    jsonl = "jsonl"
+
+
+ListFormatOpt = Annotated[
+    ListFormat,
+    typer.Option(
+        "--format", help=f"table (one page, {PAGE_ROWS} rows unless --limit), json or jsonl (every row)"
+    ),
+]
+LimitOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--limit", min=1, help=f"at most N rows (default: {PAGE_ROWS} in a table, every row in json/jsonl)"
+    ),
+]
+OffsetOpt = Annotated[int, typer.Option("--offset", min=0, help="skip the first N rows (the next page)")]
 AllAttemptsOpt = Annotated[
     bool, typer.Option("--all-attempts", help="include captions a re-label replaced (default: current only)")
 ]
@@ -177,7 +220,17 @@ def _points(xy: list[list[float]] | None) -> str:
 @app.command("sample")
 def sample(
     store: StoreOpt,
-    n: Annotated[int, typer.Option("--n", "-n", min=1, help="how many captions")] = 10,
+    n: Annotated[
+        int | None,
+        typer.Option(
+            "--limit",
+            "--n",
+            "-n",
+            min=1,
+            help=f"how many captions (default: {PAGE_ROWS} in a table, all in json/jsonl)",
+        ),
+    ] = None,
+    offset: OffsetOpt = 0,
     seed: Annotated[int | None, typer.Option("--seed", help="seed of the draw (default: a new one)")] = None,
     by_key: Annotated[bool, typer.Option("--by-key", help="the first N by frame key, not random")] = False,
     dataset: Annotated[str | None, typer.Option("--dataset", help="only this dataset")] = None,
@@ -191,20 +244,24 @@ def sample(
         bool | None, typer.Option("--flagged/--unflagged", help="only flagged (or unflagged) captions")
     ] = None,
     all_attempts: AllAttemptsOpt = False,
-    fmt: FormatOpt = OutputFormat.table,
+    fmt: ListFormatOpt = ListFormat.table,
 ) -> None:
     """Random (seeded) or filtered captions with their labels, flags and explanation."""
     if not by_key and seed is None:
         seed = secrets.randbelow(1_000_000)
         stderr().print(f"seed {seed} (pass --seed {seed} to draw the same sample)", markup=False)
     filters = Filters(dataset, split, category, speed, command, yes, rule, flagged, all_attempts)
-    rows = sample_captions(CaptionStore.open(store), n, seed=None if by_key else seed, filters=filters)
-    if fmt is OutputFormat.json:
-        emit_json(rows)
+    opened = CaptionStore.open(store)
+    limit = PAGE_ROWS if n is None and fmt is ListFormat.table else n
+    rows = iter_samples(opened, limit=limit, offset=offset, seed=None if by_key else seed, filters=filters)
+    if fmt is not ListFormat.table:
+        _emit_rows(fmt, {}, "captions", rows)
         return
+    page = list(rows)
+    total = count_samples(opened, filters)
     stdout().print(
         table(
-            f"{len(rows)} caption(s)",
+            f"{len(page)} caption(s)",
             ["frame", "speed", "command", "yes classes", "flags", "explanation"],
             [
                 [
@@ -215,10 +272,11 @@ def sample(
                     ", ".join(r["flags"]),
                     _short(r["explanation"]),
                 ]
-                for r in rows
+                for r in page
             ],
         )
     )
+    _page_hint(len(page), offset, total, "matching caption(s)")
 
 
 @app.command("flags")
@@ -226,30 +284,70 @@ def flags(
     store: StoreOpt,
     rule: Annotated[str | None, typer.Option("--rule", help=f"only this rule ({', '.join(RULES)})")] = None,
     severity: Annotated[str | None, typer.Option("--severity", help="only error or warning")] = None,
-    limit: Annotated[int | None, typer.Option("--limit", min=1, help="at most N flags")] = None,
+    limit: LimitOpt = None,
+    offset: OffsetOpt = 0,
     all_attempts: AllAttemptsOpt = False,
-    fmt: FormatOpt = OutputFormat.table,
+    fmt: ListFormatOpt = ListFormat.table,
 ) -> None:
-    """Flagged captions by rule, with what each rule measured."""
+    """Flagged captions by rule, with what each rule measured (one page; --limit, --offset, --format jsonl)."""
     if rule is not None and rule not in RULES:
         raise typer.BadParameter(f"unknown rule {rule!r}; one of {', '.join(RULES)}", param_hint="--rule")
     if severity is not None and severity not in ("error", "warning"):
         raise typer.BadParameter("must be error or warning", param_hint="--severity")
-    data = list_flags(
-        CaptionStore.open(store), rule=rule, severity=severity, limit=limit, all_attempts=all_attempts
-    )
-    if fmt is OutputFormat.json:
-        emit_json(data)
+    opened, query = CaptionStore.open(store), FlagQuery(rule, severity, all_attempts)
+    counts = flag_counts(opened, query)
+    if fmt is not ListFormat.table:
+        rows = iter_flags(opened, query, limit=limit, offset=offset)
+        _emit_rows(fmt, {"counts": counts, "total": sum(counts.values())}, "flags", rows)
         return
+    page = list(iter_flags(opened, query, limit=limit or PAGE_ROWS, offset=offset))
     out = stdout()
-    out.print(table("flags per rule", ["rule", "flags"], data["counts"].items()))
+    out.print(table("flags per rule", ["rule", "flags"], counts.items()))
     out.print(
         table(
             "flags",
             ["rule", "severity", "frame", "caption id", "detail"],
-            [[f["rule"], f["severity"], f["frame_key"], f["caption_id"], f["detail"]] for f in data["flags"]],
+            [[f["rule"], f["severity"], f["frame_key"], f["caption_id"], f["detail"]] for f in page],
         )
     )
+    _page_hint(len(page), offset, sum(counts.values()), "flag(s)")
+
+
+def _page_hint(shown: int, offset: int, total: int, what: str) -> None:
+    """On stderr: which rows of how many were shown, and how to see the others."""
+    first = offset + 1 if shown else offset
+    line = f"rows {first}-{offset + shown} of {total:,} {what}"
+    if offset + shown < total:
+        line += (
+            f"; the next page: --offset {offset + shown}; more per page: --limit N; every row: --format jsonl"
+        )
+    stderr().print(line, markup=False)
+
+
+def _emit_rows(fmt: ListFormat, head: dict[str, Any], key: str, rows: Iterable[dict[str, Any]]) -> None:
+    """Rows as JSON Lines (one object a line), or as one JSON document (``head`` and the rows under
+    ``key``; a bare list when ``head`` is empty), written as they come: constant memory."""
+    if fmt is ListFormat.jsonl:
+        for row in rows:
+            emit_json_line(row)
+        return
+    if not head:
+        _write_json_list(rows, "")
+        sys.stdout.write("\n")
+        return
+    body = json_text(head, indent=2)  # "{...\n}": the rows go in before the closing brace
+    sys.stdout.write(body[:-2] + f",\n  {json_text(key)}: ")
+    _write_json_list(rows, "  ")
+    sys.stdout.write("\n}\n")
+
+
+def _write_json_list(rows: Iterable[dict[str, Any]], indent: str) -> None:
+    sys.stdout.write("[")
+    empty = True
+    for row in rows:
+        sys.stdout.write(("\n" if empty else ",\n") + f"{indent}  " + json_text(row))
+        empty = False
+    sys.stdout.write("]" if empty else f"\n{indent}]")
 
 
 @app.command("sql", context_settings={"ignore_unknown_options": True})
