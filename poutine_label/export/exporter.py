@@ -132,18 +132,19 @@ class _SftWalk:
     share: float
     seed: int
     counts: Counter[str] = field(default_factory=Counter)
-    pool_keys_captioned: set[str] = field(default_factory=set)
+    pool_captioned: int = 0  # pool frames with a caption (counted, not kept: the pool can be millions)
     datasets: set[str] = field(default_factory=set)
 
     def _usable(self, eligible: list[Frame]) -> dict[str, Any]:
         """The captions of ``eligible`` frames that still describe their frame's future, by key."""
         usable: dict[str, Any] = {}
+        found = self.captions.get_many([str(f.key) for f in eligible])  # one scenario's lookups at once
         for f in eligible:
             self.datasets.add(f.key.dataset)
-            caption = self.captions.get(str(f.key))
+            caption = found.get(str(f.key))
             if caption is None:
                 continue
-            self.pool_keys_captioned.add(str(f.key))
+            self.pool_captioned += 1
             if matches_future(caption, f.future_xy):
                 usable[str(f.key)] = caption
             else:
@@ -193,7 +194,7 @@ class _SftWalk:
             "captions_short": counts["captions_short"],
             "scenarios_short": counts["scenarios_short"],
             "captions_outside_pool": self.captions.count_outside(
-                self.datasets, chosen_splits, self.pool_keys_captioned
+                self.datasets, chosen_splits, self.pool_captioned
             ),
             "trajectory": counts["trajectory"],
             "trajectory_at_captioned": counts["trajectory_at_captioned"],
