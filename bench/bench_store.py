@@ -3,12 +3,15 @@
 Run from the repository root: ``python -m bench.bench_store [--captions 240000]``. One JSON line per
 figure, each with the baseline measured in the same run:
 
-* ``append_captions_per_s``: ``StoreWriter.add`` (atomic Parquet parts every 256 rows) against a
-  JSON Lines append with a flush per row (what batch tools such as curator write);
+* ``append_captions_per_s``: ``StoreWriter.add`` (atomic Parquet parts every 256 rows) against the
+  same rows written by pyarrow in batches of 256 to one Parquet file (``baseline_pyarrow_batched``,
+  what a user writing Parquet directly would do); the old JSON Lines append with a flush per row
+  is kept, labelled ``old_baseline_jsonl_flush_per_row``;
 * ``resume_startup_s``: opening a store of N captions and knowing what is done (``done_ids``, what
   a re-run does before it starts), against ``SELECT caption_id FROM captions`` on the DuckDB view;
-* ``inspect_summary_s``: ``summarize`` (DuckDB over the parts) against loading every caption row
-  into Python and counting there.
+* ``inspect_summary_s``: ``summarize`` against one DuckDB ``GROUP BY`` over the same parts
+  (``baseline_duckdb_group_by``: the counts a user would ask DuckDB for); the old baseline, every
+  row loaded into Python, is kept as ``old_baseline_rows_into_python``.
 """
 
 from __future__ import annotations
@@ -22,9 +25,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
 from poutine_label.audit.summary import summarize
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
 from poutine_label.store import CaptionStore
+from poutine_label.store.tables import SCHEMAS
 
 
 def caption_row(i: int, rng: random.Random, run_id: str) -> dict[str, Any]:
@@ -116,9 +124,16 @@ def bench_append(tmp: Path, n: int) -> None:
         for row in rows:
             fh.write(json.dumps(row, default=str) + "\n")
             fh.flush()
+    old = n / (time.perf_counter() - t0)
+    schema = SCHEMAS["captions"]
+    t0 = time.perf_counter()
+    with pq.ParquetWriter(tmp / "append.parquet", schema) as out:
+        for i in range(0, n, 256):
+            out.write_table(pa.Table.from_pylist(rows[i : i + 256], schema=schema))
     base = n / (time.perf_counter() - t0)
     emit("append_captions_per_s", ours, "captions/s", rows=n, method="store_writer_parquet_parts")
-    emit("append_captions_per_s", base, "captions/s", rows=n, method="baseline_jsonl_append")
+    emit("append_captions_per_s", base, "captions/s", rows=n, method="baseline_pyarrow_batched")
+    emit("append_captions_per_s", old, "captions/s", rows=n, method="old_baseline_jsonl_flush_per_row")
 
 
 def build_store(tmp: Path, n: int) -> CaptionStore:
@@ -159,9 +174,16 @@ def bench_resume_and_summary(tmp: Path, n: int) -> None:
     counts: dict[str, int] = {}
     for row in cursor.fetchall():
         counts[row[command]] = counts.get(row[command], 0) + 1
+    old = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    duckdb.sql(
+        "SELECT dataset, split, category, speed, command, count(*) "
+        f"FROM read_parquet('{root}/captions/*/*.parquet') GROUP BY ALL"
+    ).fetchall()
     base = time.perf_counter() - t0
     emit("inspect_summary_s", ours, "s", captions=n, method="summarize_duckdb")
-    emit("inspect_summary_s", base, "s", captions=n, method="baseline_rows_into_python")
+    emit("inspect_summary_s", base, "s", captions=n, method="baseline_duckdb_group_by")
+    emit("inspect_summary_s", old, "s", captions=n, method="old_baseline_rows_into_python")
 
 
 def main() -> None:

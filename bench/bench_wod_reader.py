@@ -5,10 +5,14 @@ Run as ``python -m bench.bench_wod_reader``. Prints one JSON line per figure:
 * ``prepare_frames_per_s`` for ``method = "dct_scaled"``: the reader's path. Read the three records of a
   frame (CRC-checked, parsed), then decode the 24 views straight to the paper's sizes (current front
   476 x 532 W x H under the 512 x 512 pixel budget, others within 256 x 256) with JPEG DCT scaling;
-* ``prepare_frames_per_s`` for ``method = "full_decode_then_resize"``: the baseline, measured in the
-  same run on the same frames. The same records are read, every JPEG is decoded at full size and
-  then resized to the same target size with the same filter;
-* ``speedup``: the ratio (the issue's target is at least 2.5x);
+* ``prepare_frames_per_s`` for ``method = "pillow_draft"``: the baseline, measured in the same run
+  on the same frames: what a Pillow user would write. The same records are read, every JPEG is
+  opened with Pillow, ``Image.draft`` picks its DCT scale (1/2, 1/4 or 1/8) covering the target,
+  and the result is resized to the same target size with the same filter;
+* ``prepare_frames_per_s`` for ``method = "old_baseline_full_decode_then_resize"``: the old
+  baseline (every JPEG decoded at full size, then resized), kept under that label;
+* ``speedup``: the reader's rate over ``pillow_draft`` (``speedup_over_old_baseline``: over the
+  full decode, the figure the earlier issue's 2.5x target was set against);
 * ``index_scan_records_per_s`` and ``index_open_s``: building the index, and re-opening it from the
   cache.
 
@@ -26,6 +30,7 @@ scale, so flat synthetic images would flatter the draft path. Rounds alternate b
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
@@ -37,11 +42,12 @@ from pathlib import Path
 from typing import Any
 
 import PIL
+from PIL import Image
 from poutine_label_wod_e2e import WodE2EReader
 from poutine_label_wod_e2e.synthetic import SequenceSpec, write_wod_e2e_dataset
 
 from poutine_label.frames import Frame
-from poutine_label.images import ImagePolicy, apply_resize
+from poutine_label.images import ImagePolicy, Resize, apply_resize
 from poutine_label.plugins import ReaderOptions
 
 BENCH = "wod_reader"
@@ -55,8 +61,29 @@ def pin_one_core() -> int | None:
     return core
 
 
+METHODS = ("dct_scaled", "pillow_draft", "old_baseline_full_decode_then_resize")
+
+
+def _pillow_draft(view: Any, resize: Resize) -> Image.Image:
+    """A Pillow user's scaled decode: ``draft`` to the DCT scale covering the target, then resize."""
+    source = view.source  # the reader's record image: its bytes, as a Pillow user would get them
+    data = source.cache.get(source.path, source.offset).images[source.camera]
+    img = Image.open(io.BytesIO(data))
+    target = resize.output_size(*img.size)
+    img.draft("RGB", target)
+    return apply_resize(img, Resize("exact", *target))
+
+
+def _load(view: Any, resize: Resize, method: str) -> Image.Image:
+    if method == "dct_scaled":
+        return view.load(resize)
+    if method == "pillow_draft":
+        return _pillow_draft(view, resize)
+    return apply_resize(view.load(None), resize)
+
+
 def prepare_frames(
-    reader: WodE2EReader, policy: ImagePolicy, *, draft: bool
+    reader: WodE2EReader, policy: ImagePolicy, *, method: str
 ) -> Iterator[tuple[float, float]]:
     """Prepare every frame (read its records, decode + resize its 24 views); yield (CPU s, wall s) per frame."""
     frames = iter(reader.iter_frames())
@@ -70,14 +97,14 @@ def prepare_frames(
         current = frame.current_front
         for view in frame.view_order():
             resize = policy.resize_for(is_current_front=view is current)
-            img = view.load(resize) if draft else apply_resize(view.load(None), resize)
+            img = _load(view, resize, method)
             assert img.size == resize.output_size(view.width, view.height)
         yield time.thread_time() - cpu, time.perf_counter() - wall
 
 
-def timed_round(root: Path, cache: Path, policy: ImagePolicy, *, draft: bool) -> list[tuple[float, float]]:
+def timed_round(root: Path, cache: Path, policy: ImagePolicy, *, method: str) -> list[tuple[float, float]]:
     reader = WodE2EReader(root, ReaderOptions(cache_dir=cache))  # a fresh record cache: records are re-read
-    return list(prepare_frames(reader, policy, draft=draft))
+    return list(prepare_frames(reader, policy, method=method))
 
 
 def emit(figure: str, value: float, **extra: Any) -> None:
@@ -129,43 +156,36 @@ def main(argv: list[str] | None = None) -> None:
         open_s = time.perf_counter() - start
 
         policy = ImagePolicy()
-        timed_round(root, cache, policy, draft=True)  # warm the page cache and the imports
-        samples: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+        timed_round(root, cache, policy, method="dct_scaled")  # warm the page cache and the imports
+        samples: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
         for _ in range(args.rounds):
-            for draft in (True, False):
-                samples[draft].extend(timed_round(root, cache, policy, draft=draft))
+            for method in METHODS:
+                samples[method].extend(timed_round(root, cache, policy, method=method))
         rates = {}
-        for draft, method in ((True, "dct_scaled"), (False, "full_decode_then_resize")):
-            cpu = 1.0 / statistics.median(c for c, _ in samples[draft])
-            wall = 1.0 / statistics.median(w for _, w in samples[draft])
-            rates[draft] = (cpu, wall)
+        for method in METHODS:
+            cpu = 1.0 / statistics.median(c for c, _ in samples[method])
+            wall = 1.0 / statistics.median(w for _, w in samples[method])
+            rates[method] = (cpu, wall)
             emit(
-                "prepare_frames_per_s", cpu, method=method, clock="cpu", samples=len(samples[draft]), **common
+                "prepare_frames_per_s",
+                cpu,
+                method=method,
+                clock="cpu",
+                samples=len(samples[method]),
+                **common,
             )
             emit(
                 "prepare_frames_per_s_wall",
                 wall,
                 method=method,
                 clock="wall",
-                samples=len(samples[draft]),
+                samples=len(samples[method]),
                 **common,
             )
-        emit(
-            "speedup",
-            rates[True][0] / rates[False][0],
-            unit="x",
-            clock="cpu",
-            baseline="full_decode_then_resize",
-            target=2.5,
-        )
-        emit(
-            "speedup_wall",
-            rates[True][1] / rates[False][1],
-            unit="x",
-            clock="wall",
-            baseline="full_decode_then_resize",
-            target=2.5,
-        )
+        for figure, base in (("speedup", "pillow_draft"), ("speedup_over_old_baseline", METHODS[2])):
+            for clock, k in (("cpu", 0), ("wall", 1)):
+                name = figure if clock == "cpu" else f"{figure}_wall"
+                emit(name, rates["dct_scaled"][k] / rates[base][k], unit="x", clock=clock, baseline=base)
         emit(
             "index_scan_records_per_s",
             len(truth.records) / scan_s,
