@@ -144,6 +144,7 @@ def _scaled(
         out["captions"].append(
             row
             | {"caption_id": cid, "frame_key": key, "scenario_id": scenario, "run_id": run_id}
+            | {"base_caption_id": cid if row.get("base_caption_id") == row["caption_id"] else None}
             | {k: record[k] for k in ("past", "future", "speed_mps", "category")}
         )
     for row in template.get("frames", []):
@@ -218,7 +219,11 @@ def commands(out: Path, n: int, store: Path, audit: bool) -> dict[str, list[str]
     return runs
 
 
-def bench_size(out: Path, n: int, audit: bool) -> dict[str, tuple[float, float]]:
+def bench_size(
+    out: Path, n: int, audit: bool, first: dict[str, tuple[float, float]] | None, first_n: int
+) -> dict[str, tuple[float, float]]:
+    """Measure every command on the store of ``n`` captions, printing each figure as it comes
+    (with its ratio to the figures of ``first_n`` captions, when given)."""
     # built in a child: a child's ru_maxrss starts at its parent's, so this process stays small
     subprocess.run(
         [sys.executable, "-m", "bench.bench_scale", "--out", str(out), "--build", str(n)], check=True
@@ -227,7 +232,17 @@ def bench_size(out: Path, n: int, audit: bool) -> dict[str, tuple[float, float]]
     shutil.rmtree(out / f"export-{label(n)}", ignore_errors=True)
     figures = {}
     for figure, argv in commands(out, n, store, audit).items():
-        figures[figure] = measure(argv)
+        wall, rss = figures[figure] = measure(argv)
+        ratio = {}
+        if first is not None:
+            ratio = {
+                "ratio_to": first_n,
+                "wall_ratio": round(wall / first[figure][0], 3),
+                "rss_ratio": round(rss / first[figure][1], 3),
+            }
+        emit(figure, wall, "s", captions=n, peak_rss_mib=round(rss, 1), **ratio)
+    summary, group_by = figures["inspect_summary"][0], figures["baseline_duckdb_group_by"][0]
+    emit("inspect_summary_vs_group_by", summary / group_by, "x", captions=n)
     return figures
 
 
@@ -257,22 +272,9 @@ def main() -> None:
         return
     bench_startup()
     sizes = sorted(args.sizes)
-    results = {n: bench_size(args.out, n, not args.no_audit) for n in sizes}
-    first = results[sizes[0]]
-    for n, figures in results.items():
-        for figure, (wall, rss) in figures.items():
-            ratio = (
-                {}
-                if n == sizes[0]
-                else {
-                    "ratio_to": sizes[0],
-                    "wall_ratio": round(wall / first[figure][0], 3),
-                    "rss_ratio": round(rss / first[figure][1], 3),
-                }
-            )
-            emit(figure, wall, "s", captions=n, peak_rss_mib=round(rss, 1), **ratio)
-        summary, group_by = figures["inspect_summary"][0], figures["baseline_duckdb_group_by"][0]
-        emit("inspect_summary_vs_group_by", summary / group_by, "x", captions=n)
+    first = bench_size(args.out, sizes[0], not args.no_audit, None, sizes[0])
+    for n in sizes[1:]:
+        bench_size(args.out, n, not args.no_audit, first, sizes[0])
 
 
 if __name__ == "__main__":

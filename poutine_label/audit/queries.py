@@ -19,7 +19,7 @@ from typing import Any
 from poutine_label.audit.rules import RULES
 from poutine_label.errors import ConfigError
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore, arrow_batches, fetch_row
+from poutine_label.store import CaptionStore, arrow_batches, cap_memory, fetch_row
 
 PAGE_ROWS = 50  # what a person reads at once: inspect flags and sample show one page by default
 BATCH_ROWS = 1024
@@ -216,7 +216,7 @@ def iter_samples(
 ) -> Iterator[dict[str, Any]]:
     """Captions matching the filters, in a seeded random order (``seed=None``: by frame key), from
     ``offset`` on, at most ``limit`` (None: all), with their checks: read a batch at a time."""
-    con, checks_con = store.connect(), store.connect()  # one streams the rows, one reads their checks
+    con, checks_con = cap_memory(store.connect()), store.connect()  # one streams the rows, one reads checks
     sql, params = _sample_sql(filters or Filters(), seed)
     page, page_params = _page(limit, offset)
     for rows in _batches(con, sql + page, [*params, *page_params]):
@@ -259,7 +259,7 @@ class FlagQuery:
 def flag_counts(store: CaptionStore, query: FlagQuery) -> dict[str, int]:
     """Flags per rule (one grouped query)."""
     where, params = query.where()
-    rows = store.connect().execute(
+    rows = cap_memory(store.connect()).execute(
         f"SELECT f.rule, count(*) FROM flags f WHERE {where} GROUP BY 1 ORDER BY 1", params
     )
     return {rule: int(n) for rule, n in rows.fetchall()}
@@ -276,7 +276,7 @@ def iter_flags(
         f"FROM flags f JOIN captions c USING (caption_id) WHERE {where} "
         "ORDER BY f.rule, f.frame_key, f.caption_id" + page
     )
-    for rows in _batches(store.connect(), sql, [*params, *page_params]):
+    for rows in _batches(cap_memory(store.connect()), sql, [*params, *page_params]):
         yield from rows
 
 

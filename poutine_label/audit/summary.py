@@ -15,7 +15,7 @@ import duckdb
 from poutine_label.audit.flags import UNAUDITED_PARAMS, unaudited_sql
 from poutine_label.audit.rules import RULES, RULES_HASH, SEVERITY
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore, fetch_row
+from poutine_label.store import CaptionStore, cap_memory, fetch_row
 
 CURRENT_CHECKS = "SELECT * FROM s_checks WHERE caption_id IN (SELECT caption_id FROM s_current)"
 
@@ -35,7 +35,7 @@ def _materialize(con: Any) -> None:
 
 
 def summarize(store: CaptionStore) -> dict[str, Any]:
-    con = store.connect()
+    con = cap_memory(store.connect())  # the temporary tables spill past the cap: flat memory
     _materialize(con)
 
     def scalar(sql: str, params: list[Any] | None = None) -> Any:

@@ -12,9 +12,9 @@ samples).
 Only the columns the chain of thought needs are read (the answer, and the future the caption was
 made for, to catch a caption whose frame changed since). The walk asks for the captions of one
 scenario's frames at a time, in the reader's order, which is not the store's: the chosen captions
-are streamed out of DuckDB in record batches (its memory capped, :data:`DUCKDB_MEMORY`, so a
-large window spills to disk) into a keyed SQLite file in a temporary folder, and each lookup reads
-that file's B-tree. Memory does not grow with the store; 2.4 M captions cost disk, not RAM.
+are streamed out of DuckDB in record batches (its memory capped by
+:func:`~poutine_label.store.cap_memory`, so a large window spills to disk) into a keyed SQLite
+file in a temporary folder, and each lookup reads that file's B-tree. Memory does not grow with the store; 2.4 M captions cost disk, not RAM.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from poutine_label.schemas import CRITICAL_OBJECT_CLASSES
-from poutine_label.store import CaptionStore, arrow_batches
+from poutine_label.store import CaptionStore, arrow_batches, cap_memory
 
 CURRENT_VIEW = "current_captions"
 _COLUMNS = [
@@ -43,7 +43,6 @@ _COLUMNS = [
     "future",
 ]
 FUTURE_TOLERANCE_M = 1e-3
-DUCKDB_MEMORY = "256MB"  # what the selection query may hold before DuckDB spills to its temporary folder
 BATCH_ROWS = 4096
 _LOOKUP_KEYS = 500  # keys per IN (...) lookup, below SQLite's parameter limit
 
@@ -130,9 +129,7 @@ class CaptionIndex:
     @classmethod
     def load(cls, store: CaptionStore, *, drop_flagged: bool = False) -> CaptionIndex:
         folder = tempfile.TemporaryDirectory(prefix="poutine-export-captions-")
-        con = store.connect()
-        con.execute(f"SET memory_limit = '{DUCKDB_MEMORY}'")
-        con.execute("SET temp_directory = ?", [str(Path(folder.name) / "duckdb")])
+        con = cap_memory(store.connect())
         con.execute("SET preserve_insertion_order = false")  # the keyed file orders; DuckDB need not
         views = {r[0] for r in con.execute("SELECT view_name FROM duckdb_views()").fetchall()}
         view, sql = _selection_sql(views, drop_flagged)

@@ -27,8 +27,11 @@ No import of the CLI happens here: a trainer needs only this package's base inst
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
+import tempfile
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -121,6 +124,27 @@ def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], b
     rel = con.sql(sql, params=params)
     to_reader = getattr(rel, "to_arrow_reader", None) or rel.fetch_arrow_reader
     return to_reader(batch_size)
+
+
+READ_MEMORY_LIMIT = "512MB"  # what a reader's DuckDB holds before it spills: flat memory at any store size
+_SPILL_DIR: list[Path] = []
+
+
+def _spill_dir() -> Path:
+    """This process's folder for DuckDB's spilled data (DuckDB removes its files; the folder goes at exit)."""
+    if not _SPILL_DIR:
+        folder = Path(tempfile.mkdtemp(prefix="poutine-label-duckdb-"))
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+        _SPILL_DIR.append(folder)
+    return _SPILL_DIR[0]
+
+
+def cap_memory(con: duckdb.DuckDBPyConnection, limit: str = READ_MEMORY_LIMIT) -> duckdb.DuckDBPyConnection:
+    """Cap what ``con``'s queries hold in memory: sorts, windows, joins and temporary tables past
+    ``limit`` spill to a temporary folder of this process (never the working directory)."""
+    con.execute(f"SET memory_limit = '{limit}'")
+    con.execute("SET temp_directory = ?", [str(_spill_dir())])
+    return con
 
 
 def fetch_row(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any] | None = None) -> tuple[Any, ...]:
