@@ -126,7 +126,8 @@ def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], b
     return to_reader(batch_size)
 
 
-READ_MEMORY_LIMIT = "512MB"  # what a reader's DuckDB holds before it spills: flat memory at any store size
+# what a reader's DuckDB holds before it spills (flat memory at any store size); a DuckDB size
+READ_MEMORY_LIMIT = os.environ.get("POUTINE_LABEL_DUCKDB_MEMORY", "512MB")
 _SPILL_DIR: list[Path] = []
 
 
