@@ -22,7 +22,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from poutine_label.pipeline.options import OutputFormat  # the --format of every command
+from poutine_label.choices import OutputFormat  # the --format of every command
 
 # C0 controls but tab and newline, DEL and C1 (ESC, CSI 0x9b and OSC 0x9d start terminal sequences),
 # the bidi embeddings, overrides, isolates and marks ("Trojan Source"), the line and paragraph

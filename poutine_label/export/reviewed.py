@@ -65,9 +65,11 @@ def apply_reviews(index: CaptionIndex, store: CaptionStore | None, policy: Revie
     by_caption: dict[str, list[Review]] = {}
     for review in load_reviews(store):  # oldest first: the last correction of a caption wins
         by_caption.setdefault(review.caption_id, []).append(review)
-    for key, row in list(index.by_key.items()):
+    # The reviewed frames only (a few, a person reviewed them), not every caption of the store.
+    frame_keys = {r.frame_key for reviews in by_caption.values() for r in reviews}
+    for key, row in sorted(index.get_many(frame_keys).items()):
         reviews = by_caption.get(row["caption_id"])
-        if not reviews:
+        if not reviews:  # the frame's caption now is another than the one reviewed
             continue
         counts["reviewed"] += 1
         rejected = any(r.rejected for r in reviews)

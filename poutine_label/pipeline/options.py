@@ -24,6 +24,7 @@ from typing import Annotated, Any, get_args, get_type_hints
 
 from poutine_label.answers import RetryPolicy
 from poutine_label.budget import DEFAULT_COMPLETION_TOKENS
+from poutine_label.choices import OutputFormat
 from poutine_label.errors import ConfigError
 from poutine_label.images import DEFAULT_MAX_IMAGE_PIXELS, ImagePolicy, parse_pixels, parse_size
 from poutine_label.pipeline.config import ExecutorName, RunConfig
@@ -71,13 +72,6 @@ class LogFormat(StrEnum):
 class Redo(StrEnum):
     failed = "failed"
     flagged = "flagged"
-
-
-class OutputFormat(StrEnum):
-    """``--format`` of every command: a table for a person, JSON that always parses."""
-
-    table = "table"
-    json = "json"
 
 
 @dataclass(frozen=True)
