@@ -52,7 +52,8 @@ def _check_unit(name: str, value: float, *, open_low: bool) -> None:
         raise ConfigError(f"{name} must be in {'(0' if open_low else '[0'}, 1], got {value}")
 
 
-def _record_manifest(out_dir: Path, entry: str, summary: dict[str, Any]) -> None:
+def _record_manifest(out_dir: Path, entry: str, summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """Record ``summary`` in the folder's manifest; every recorded export of the same format."""
     path = out_dir / MANIFEST
     manifest: dict[str, Any] = {}
     if path.is_file():
@@ -65,6 +66,7 @@ def _record_manifest(out_dir: Path, entry: str, summary: dict[str, Any]) -> None
     manifest["exports"][entry] = summary
     text = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    return [e for e in manifest["exports"].values() if e.get("format") == summary["format"]]
 
 
 def _clear_stale(out_dir: Path) -> list[str]:
@@ -318,7 +320,9 @@ def export_sft(
             "max_size": list(max_size),
         },
     }
-    _record_manifest(out_dir, f"{name}.{format}", summary)
+    summary["recipe"] = writer_cls.write_recipe(
+        out_dir, _record_manifest(out_dir, f"{name}.{format}", summary)
+    )
     return summary
 
 
@@ -452,5 +456,7 @@ def export_grpo(
             "max_size": list(max_size),
         },
     }
-    _record_manifest(out_dir, f"{name}.{format}", summary)
+    summary["recipe"] = writer_cls.write_recipe(
+        out_dir, _record_manifest(out_dir, f"{name}.{format}", summary)
+    )
     return summary

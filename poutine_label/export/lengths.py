@@ -6,7 +6,8 @@ tokens; its SFT ``max_length`` of 1024 with ``truncation="error"`` rejects a 2.7
 thought). The export therefore measures every sample as Qwen2.5-VL sees it and reports the longest:
 
 * image tokens by the Qwen2.5-VL resize rule on the written image's size, plus the two delimiters;
-* text tokens with a tokenizer when one is given (``--tokenizer``), plus 5 tokens per turn for the
+* text tokens with a tokenizer when one is given (``--tokenizer``) or the trained model's is in the
+  local Hugging Face cache, plus 5 tokens per turn for the
   chat template (``<|im_start|>``, role, newline, ``<|im_end|>``, newline) and 3 for the generation
   prompt; without one, the UTF-8 byte count, an upper bound for any byte-level BPE tokenizer (each
   token covers at least one byte), labelled as such.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from poutine_label.export.images import ImageWriter
@@ -27,6 +29,7 @@ from poutine_label.export.samples import Sample
 from poutine_label.export.sft import IMAGE_TAG
 from poutine_label.images import image_tokens
 
+TRAINED_MODEL = "Qwen/Qwen2.5-VL-3B-Instruct"  # the paper's base model, counted with when it is cached
 TURN_OVERHEAD = 5
 GENERATION_PROMPT = 3
 IMAGE_DELIMITERS = 2
@@ -54,7 +57,9 @@ class LengthMeter:
 
     @classmethod
     def for_images(cls, images: ImageWriter, tokenizer: str | None = None) -> LengthMeter:
-        """A meter for the images ``images`` writes; text counted with ``tokenizer`` if given."""
+        """A meter for the images ``images`` writes; text counted with ``tokenizer`` if given, else
+        with the trained model's tokenizer when it is in the local Hugging Face cache."""
+        tokenizer = tokenizer or cached_model(TRAINED_MODEL)
         if tokenizer is None:
             return cls(images.size)
         from poutine_label.budget import load_tokenizer
@@ -97,4 +102,15 @@ class LengthMeter:
             "longest_sample_tokens": self.sample.tokens,
             "longest_sample_key": self.sample.key,
             "text_tokens": counted,
+            "tokenizer": self.tokenizer_name if self.tokenizer is not None else None,
         }
+
+
+def cached_model(repo_id: str) -> str | None:
+    """The local snapshot folder of a hub model whose tokenizer is cached, or None (no download)."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:
+        return None
+    found = try_to_load_from_cache(repo_id, "tokenizer_config.json")
+    return str(Path(found).parent) if isinstance(found, str) else None

@@ -8,7 +8,8 @@ left behind (:mod:`~poutine_label.export.tmpfiles` names the temporaries).
 Files a trainer needs beside the records (a reward module to point it at, a dataset registry that
 names the record files) come from the writer class too: :meth:`FormatWriter.extra_files` runs once
 per export, after every record file is in place, and returns what it wrote by role for the
-summary. The exporter only calls the interface; it knows no format by name.
+summary, and :meth:`FormatWriter.write_recipe` writes the trainer's recipe once the export is in the
+manifest. The exporter only calls the interface; it knows no format by name.
 """
 
 from __future__ import annotations
@@ -164,6 +165,16 @@ class FormatWriter(ABC):
         reward module), so a role must not be a split name. Nothing by default.
         """
         return {}
+
+    @classmethod
+    def write_recipe(cls, out_dir: Path, exports: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+        """Write the trainer's recipe beside the data; the summary's ``recipe`` entry, or None.
+
+        Called after every export, with the summaries of all exports of this format in ``out_dir``
+        (the manifest's, this one included), so one recipe covers an SFT and a GRPO export
+        (:mod:`~poutine_label.export.formats.recipes`). No recipe by default.
+        """
+        return None
 
     def abort(self) -> None:
         """Drop the temporary file (the error that caused the abort is the one worth reporting)."""

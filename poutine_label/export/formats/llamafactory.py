@@ -10,7 +10,7 @@ LLaMA-Factory *drops* a row whose turns are out of order with only a warning, an
 image count mismatch mid-training, so both are checked here. It has no GRPO trainer.
 
 The entry is written by :meth:`LlamaFactoryWriter.extra_files` once the JSON file is in place, and
-listed in the summary's ``files``.
+listed in the summary's ``files``; the recipe is ``llamafactory_sft.yaml`` (JSON values are YAML).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from poutine_label.export.formats.base import FormatWriter, check_string_record, write_text_file
+from poutine_label.export.formats.recipes import TRAINERS, exports_of, header, write_recipe
 from poutine_label.export.samples import ExportError, Sample
 
 DATASET_INFO = "dataset_info.json"
@@ -83,8 +84,47 @@ class LlamaFactoryWriter(FormatWriter):
             self._fh.close()
 
     @classmethod
+    def write_recipe(cls, out_dir: Path, exports: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+        return llamafactory_recipe(out_dir, exports)
+
+    @classmethod
     def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
         """Each written file's entry in ``dataset_info.json``, named by its stem (``--name``)."""
         for writer in written:
             register(out_dir, writer.stem, writer.path.name)
         return {"dataset_info": DATASET_INFO}
+
+
+RECIPE = "llamafactory_sft.yaml"
+
+
+def yaml_value(value: Any) -> str:
+    """JSON for YAML, but floats always with a dot (YAML 1.1 reads ``1e-05`` as a string)."""
+    return f"{value:.6e}" if isinstance(value, float) else json.dumps(value)
+
+
+def llamafactory_recipe(out_dir: Path, exports: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """``llamafactory_sft.yaml``: full SFT of every SFT export in the folder's dataset_info.json."""
+    inp = exports_of(out_dir, exports)
+    limits = inp.limits()
+    run_dir = inp.run_dir("llamafactory", "sft")
+    settings: dict[str, Any] = {
+        "model_name_or_path": inp.base_model(),
+        "stage": "sft",
+        "do_train": True,
+        "finetuning_type": "full",  # the default is lora
+        "template": "qwen2_vl",  # Qwen2-VL and Qwen2.5-VL
+        "dataset_dir": str(inp.export_dir),  # holds dataset_info.json; image paths are relative to it
+        "dataset": ",".join(inp.sft_names()),
+        "image_max_pixels": 262144,  # 512 x 512
+        "cutoff_len": limits.sample_limit,  # the default 2048 silently truncates
+        "learning_rate": 1.0e-5,
+        "lr_scheduler_type": "cosine",
+        "num_train_epochs": 2.0,
+        "bf16": True,
+        "output_dir": str(run_dir),  # the final model, for a later stage
+    }
+    usage = f"llamafactory-cli train {inp.path(RECIPE)} [KEY=VALUE ...]"
+    text = header(TRAINERS["llamafactory"], usage, limits)
+    text += "".join(f"{key}: {yaml_value(value)}\n" for key, value in settings.items())
+    return write_recipe(out_dir, RECIPE, text, sample_limit=limits.sample_limit, sft_output=str(run_dir))

@@ -11,13 +11,14 @@ SFT rows are verl's multi-turn SFT shape: ``messages`` (string content with ``<i
 ``images``, from the same Parquet layout.
 
 A GRPO export also writes ``verl_reward.py``, the module ``custom_reward_function.path`` names
-(it re-exports :func:`poutine_label.rewards.compute_score`).
+(it re-exports :func:`poutine_label.rewards.compute_score`). The recipe is ``verl_train.sh
+sft|grpo``: GRPO starts from the Hugging Face copy of the SFT stage's newest checkpoint.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,15 @@ from poutine_label.export.formats.parquet import (
     STRING_MESSAGES_TYPE,
     ParquetSink,
     image_structs,
+)
+from poutine_label.export.formats.recipes import (
+    TRAINERS,
+    command_lines,
+    exports_of,
+    latest,
+    option,
+    shell_recipe,
+    write_recipe,
 )
 from poutine_label.export.samples import ExportError, Sample
 
@@ -141,6 +151,75 @@ class VerlWriter(FormatWriter):
         self.sink.close()
 
     @classmethod
+    def write_recipe(cls, out_dir: Path, exports: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+        return verl_recipe(out_dir, exports)
+
+    @classmethod
     def extra_files(cls, out_dir: Path, task: str, written: Sequence[FormatWriter]) -> dict[str, str]:
         """GRPO: the reward module, once per export (it names no file)."""
         return write_reward_module(out_dir, task, REWARD_FILE, REWARD_SOURCE)
+
+
+RECIPE = "verl_train.sh"
+
+
+def hydra_list(paths: Sequence[str]) -> str:
+    return paths[0] if len(paths) == 1 else "[" + ",".join(paths) + "]"
+
+
+def verl_recipe(out_dir: Path, exports: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """``verl_train.sh sft|grpo``: verl's sft_trainer into runs/verl-sft (with a Hugging Face copy of
+    the model), main_ppo's GRPO from the newest such copy; ``data.*`` one setting a line."""
+    inp = exports_of(out_dir, exports)
+    limits = inp.limits()
+    sft_dir, grpo_dir = inp.run_dir("verl", "sft"), inp.run_dir("verl", "grpo")
+    stages: dict[str, str] = {}
+    if inp.sft_files():
+        stages["sft"] = command_lines(
+            "torchrun --standalone --nnodes=1 --nproc_per_node=${NPROC:-8} -m verl.trainer.sft_trainer",
+            option("data.train_files=", hydra_list([inp.path(f) for f in inp.sft_files()])),
+            "data.messages_key=messages",
+            option("data.max_length=", limits.sample_limit),
+            "data.truncation=error",
+            option("data.max_token_len_per_gpu=", 2 * limits.sample_limit),
+            "data.train_batch_size=32",
+            "data.micro_batch_size_per_gpu=2",
+            option("model.path=", inp.base_model()),
+            "optim.lr=1e-5 optim.lr_scheduler_type=cosine trainer.total_epochs=2",
+            "trainer.n_gpus_per_node=${NPROC:-8} trainer.logger='[console]'",
+            option("trainer.default_local_dir=", sft_dir),
+            "checkpoint.save_contents='[model,optimizer,extra,hf_model]'",  # the huggingface/ copy GRPO loads
+        )
+    if inp.grpo_files("train"):
+        heldout = inp.grpo_files("heldout") or inp.grpo_files("train")
+        stages["grpo"] = latest(f"{sft_dir}/global_step_*/huggingface", "verl SFT model", "sft")
+        stages["grpo"] += command_lines(
+            "python -m verl.trainer.main_ppo algorithm.adv_estimator=grpo",
+            option("data.train_files=", hydra_list([inp.path(f) for f in inp.grpo_files("train")])),
+            option("data.val_files=", hydra_list([inp.path(f) for f in heldout])),
+            "data.prompt_key=prompt",
+            "data.image_key=images",
+            option("data.max_prompt_length=", limits.prompt_limit),
+            "data.max_response_length=256",
+            "data.filter_overlong_prompts=True",
+            "data.train_batch_size=64",
+            option("reward.custom_reward_function.path=", inp.path(REWARD_FILE)),
+            "reward.custom_reward_function.name=compute_score",
+            'actor_rollout_ref.model.path="$MODEL" actor_rollout_ref.rollout.name=vllm',
+            "actor_rollout_ref.rollout.n=8 actor_rollout_ref.rollout.temperature=0.9",
+            "actor_rollout_ref.actor.optim.lr=1e-6 actor_rollout_ref.actor.ppo_mini_batch_size=16",
+            "actor_rollout_ref.actor.use_dynamic_bsz=True",
+            "actor_rollout_ref.actor.use_kl_loss=True actor_rollout_ref.actor.kl_loss_coef=0.04",
+            "trainer.n_gpus_per_node=${NPROC:-8} trainer.logger='[console]'",
+            option("trainer.default_local_dir=", grpo_dir),
+        )
+    text = shell_recipe(TRAINERS["verl"], inp, RECIPE, stages)
+    return write_recipe(
+        out_dir,
+        RECIPE,
+        text,
+        sample_limit=limits.sample_limit,
+        prompt_limit=limits.prompt_limit,
+        sft_output=str(sft_dir),
+        grpo_model=f"{sft_dir}/global_step_*/huggingface (the newest)",
+    )
