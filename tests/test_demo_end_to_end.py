@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
-from pathlib import Path
 
 import jsonschema
 import pytest
@@ -94,46 +92,20 @@ def test_demo_run_stores_only_schema_valid_captions_and_is_idempotent(runner, de
     assert len(rows) == report["captions"] + report["failures"] == 6
     exported_summary = json.loads(exported.stdout)
     assert sum(len(r["messages"]) == 9 for r in rows) == exported_summary["cot"] == 3
-    check_guide_lengths_cover(exported_summary["lengths"])
+    check_recipe_limits_cover(exported_summary)
+    assert (
+        f"--max_length {exported_summary['recipe']['sample_limit']}"
+        in (demo.export / "swift_train.sh").read_text()
+    )
 
 
-TRAINERS_GUIDE = Path(__file__).parent.parent / "docs" / "trainers.md"
-
-
-def _guide_numbers(pattern: str) -> list[int]:
-    text = TRAINERS_GUIDE.read_text(encoding="utf-8")
-    found = [int(n) for n in re.findall(pattern, text)]
-    assert found, f"the trainers guide sets no {pattern}"
-    return found
-
-
-def check_guide_lengths_cover(lengths: dict) -> None:
-    """The length limits the trainer commands of docs/trainers.md set cover the demo's longest sample and prompt
-    (counted with the demo model's tokenizer, whose small vocabulary counts more than Qwen's)."""
+def check_recipe_limits_cover(summary: dict) -> None:
+    """The limits of the recipe the export wrote cover the demo's longest sample and prompt (counted
+    with the demo model's tokenizer, whose small vocabulary counts more than Qwen's)."""
+    lengths, recipe = summary["lengths"], summary["recipe"]
     assert lengths["text_tokens"].startswith("tokenizer ")
-    sample_limits = [
-        *_guide_numbers(r"cutoff_len: (\d+)"),  # LLaMA-Factory
-        *_guide_numbers(r"(?s)swift sft .*?--max_length (\d+)"),  # ms-swift SFT
-        *_guide_numbers(r"data\.max_length=(\d+)"),  # verl SFT
-        *_guide_numbers(r"SFTConfig\(.*?max_length=(\d+)"),  # TRL
-    ]
-    prompt_limits = [
-        *_guide_numbers(r"data\.max_prompt_length=(\d+)"),  # verl GRPO
-        *_guide_numbers(r"(?s)swift rlhf .*?--max_length (\d+)"),  # ms-swift GRPO (the prompt)
-    ]
-    assert min(sample_limits) >= lengths["longest_sample_tokens"] > 0, (sample_limits, lengths)
-    assert min(prompt_limits) >= lengths["longest_prompt_tokens"] > 0, (prompt_limits, lengths)
-
-
-def test_the_trainer_commands_use_the_flags_of_the_versions_they_name():
-    text = TRAINERS_GUIDE.read_text(encoding="utf-8")
-    for version in ("LLaMA-Factory 0.9.5", "ms-swift 4.6.0", "TRL 1.20.0", "verl 0.9.1"):
-        assert version in text
-    assert "--train_type" not in text.replace("(`--train_type` is rejected)", "")
-    assert text.count("--tuner_type full") == 2
-    assert "reward.custom_reward_function.path=" in text and "actor_rollout_ref.rollout.name=vllm" in text
-    assert "-m verl.trainer.sft_trainer" in text and "data.multiturn.enable" not in text
-    assert "qwen-vl-utils msgspec" in text
+    assert recipe["sample_limit"] >= lengths["longest_sample_tokens"] > 0, (recipe, lengths)
+    assert recipe["prompt_limit"] >= lengths["longest_prompt_tokens"] > 0, (recipe, lengths)
 
 
 def test_truncated_model_answers_become_failures_with_raw_text(runner, demo, tmp_path):

@@ -159,6 +159,7 @@ def sft(
         )
     emit_json(summary)
     stderr().print(safe_text(sft_summary_line(summary), multiline=True))
+    _print_recipe(summary)
     _print_issues(summary)
 
 
@@ -211,7 +212,22 @@ def grpo(
         markup=False,
         highlight=False,
     )
+    _print_recipe(summary)
     _print_issues(summary)
+
+
+def _print_recipe(summary: dict) -> None:
+    """The recipe written beside the data and the limits it sets (never below the figures above)."""
+    recipe = summary.get("recipe")
+    if recipe:
+        limits = [f"{k.removesuffix('_limit')} limit {v}" for k, v in recipe.items() if k.endswith("_limit")]
+        stderr().print(
+            safe_text(
+                f"recipe {recipe['file']}: {', '.join(limits)} (see its first lines to install and run)"
+            ),
+            markup=False,
+            highlight=False,
+        )
 
 
 def _print_issues(summary: dict) -> None:
