@@ -55,3 +55,29 @@ def test_grpo_trainer_passes_the_rfs_columns_to_the_rewards(tmp_path_factory, tm
     ).train()
     assert len(seen["rfs_trajectories"][0]) == 3 and len(seen["rfs_trajectories"][0][0]) == 20
     assert seen["rfs_scores"][0] == [10.0, 6.5, 0.0] and seen["rfs_init_speed"][0] > 0
+
+
+def test_the_exported_trl_recipe_trains_sft_then_grpo_on_the_sft_model(tmp_path_factory, tiny_model_dir):
+    """The recipe the export wrote, run as the smoke script runs it (its overrides, nothing else)."""
+    import json
+    import subprocess
+    import sys
+
+    from bench.trainer_smoke import DEMO_MODEL, OVERRIDES
+
+    out = tmp_path_factory.mktemp("trl-recipe")
+    tok = ["--tokenizer", str(tiny_model_dir)]
+    export("sft", "--store", str(wod_store(tmp_path_factory)), "--out", str(out), "-f", "trl", *tok)
+    root = str(wod_dataset(tmp_path_factory).root)
+    export("grpo", "-d", "wod-e2e", "--root", root, "--out", str(out), "-f", "trl", "--held-out", "2", *tok)
+    reports = {}
+    for task in ("sft", "grpo"):
+        args = [a.replace(DEMO_MODEL, str(tiny_model_dir)) for a in OVERRIDES[("trl", task)]]
+        done = subprocess.run(
+            [sys.executable, str(out / "trl_train.py"), task, *args], capture_output=True, text=True, cwd=out
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+        reports[task] = json.loads(done.stdout.strip().splitlines()[-1])
+    assert reports["sft"]["steps"] == reports["grpo"]["steps"] == 1 and reports["sft"]["loss"] > 0
+    assert (out / "runs" / "trl-sft" / "config.json").is_file()  # the model GRPO started from
+    assert reports["grpo"]["dataset_rows"] > 0
