@@ -203,8 +203,9 @@ def option(flag: str, *values: Any) -> str:
 
 
 def latest(pattern: str, what: str, before: str) -> str:
-    """Bash lines that set MODEL to the newest folder matching ``pattern`` or stop with the fix."""
+    """Bash lines that set MODEL (unless the caller did) to the newest folder matching ``pattern``,
+    or stop with the fix."""
     return (
-        f"  MODEL=$(ls -td {pattern} 2>/dev/null | head -n 1 || true)\n"
-        f'  [ -n "$MODEL" ] || {{ echo "no {what} ({pattern}): run {before} first" >&2; exit 1; }}\n'
+        f"  MODEL=${{MODEL:-$(ls -td {pattern} 2>/dev/null | head -n 1 || true)}}\n"
+        f'  [ -n "$MODEL" ] || {{ echo "no {what} ({pattern}): run {before} first, or set MODEL" >&2; exit 1; }}\n'
     )
