@@ -180,7 +180,10 @@ def _trainer_state(run_dir: Path) -> dict[str, Any]:
 
 
 def _rows(output: str) -> int | None:
-    found = re.findall(r"Num examples = ([\d,]+)", output)
+    """The rows the trainer's dataset code loaded, as the trainer logs them (HF Trainer, ms-swift)."""
+    found = re.findall(r"Num examples = ([\d,]+)", output) or re.findall(
+        r"(?s)train_dataset: Dataset\(\{.*?num_rows: (\d+)", output
+    )
     return int(found[0].replace(",", "")) if found else None
 
 
