@@ -16,12 +16,14 @@ sums the outcomes; the work happens in Ray:
    reserving the engine's GPUs and ``--cpus-per-actor`` CPUs, 1 by default,
    :func:`engine_resources`; at most as many reader tasks run at once as the CPUs left allow, and
    a cluster that leaves none, or lacks the actors' GPUs, is refused before anything is
-   scheduled, :func:`reader_slots`): each builds the engine plugin once,
-   answers its batches through the local run's :class:`AnswerStream` (answer policy, retries,
-   in-flight bound), writes frames, captions (each with its checks, in one group) and failures
-   with its own :class:`StoreWriter` into the part folder ``<run_id>-a<id>`` (two actors never
-   write the same file; the rows carry the run's id), flushes at the end of every batch and
-   returns one small outcome row per event;
+   scheduled, :func:`reader_slots`): each builds the engine plugin once, holds up to
+   ``BATCHES_PER_ACTOR`` batches at once and answers all of them through one
+   :class:`AnswerStream` (answer policy, retries, in-flight bound), so that its engine stays full
+   across batch boundaries; writes frames, captions (each with its checks, in one group) and
+   failures with the local run's :class:`AnswerWriter` over its own :class:`StoreWriter` into the
+   part folder ``<run_id>-a<id>`` (two actors never write the same file; the rows carry the run's
+   id), flushes each batch when its last answer is written and returns one small outcome row per
+   event. A frame listed twice is dropped by its reader task (one ``duplicate`` row);
 4. **the driver** iterates the outcomes: progress, the local run's :class:`RunReport`, and
    ``runs/<run_id>.json`` naming the executor and the cluster's nodes and resources.
 
@@ -40,7 +42,7 @@ the next run (either executor) resumes from the store.
 Stopping (a signal to the driver, as for a local run: SIGINT, SIGTERM or SIGHUP): the first
 writes a stop marker into the store (``locks/stop-<run_id>``); the reader tasks stop emitting when
 they see it, the actors take no new batch (the rows queued between the stages are dropped: their
-frames stay to do), answer and flush the batch they hold, and the run ends ``interrupted`` (exit
+frames stay to do), answer and flush the batches they hold, and the run ends ``interrupted`` (exit
 128 + the signal's number). A second signal, or the end of ``--grace-s``, leaves at once: Ray
 cancels the actors, and only their unflushed batches are lost. A run that did not complete
 reports its captions and failures as the store holds them (the outcomes of the batches in the
@@ -50,6 +52,8 @@ folder every node shares.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import io
 import json
 import os
@@ -59,11 +63,11 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import duckdb
 from PIL import Image
@@ -73,20 +77,29 @@ from poutine_label.answers import Answer
 from poutine_label.chat import ChatMessage
 from poutine_label.errors import ConfigError, DatasetError, EngineError, MissingExtraError, PoutineError
 from poutine_label.frames import ReaderIssue
-from poutine_label.pipeline.answering import AnswerStream
+from poutine_label.pipeline.answering import WAIT_S, AnswerStream
+from poutine_label.pipeline.base import FirstListing, RunBase, build_provenance, load_engine
+from poutine_label.pipeline.config import RunConfig
 from poutine_label.pipeline.feeder import Event, FeedSpec, IssueEvent, JobEvent, SkippedEvent, frame_events
 from poutine_label.pipeline.jobs import Job
-from poutine_label.pipeline.rows import issue_row
-from poutine_label.pipeline.runner import CaptionRun, RunConfig, RunInterrupted, RunReport
+from poutine_label.pipeline.report import ProgressCallback, RunInterrupted, RunReport
+from poutine_label.pipeline.rows import Provenance
 from poutine_label.pipeline.stopping import StopSignals
+from poutine_label.pipeline.writing import AnswerWriter
+from poutine_label.plugins import Engine
+from poutine_label.schemas import published_schema
 from poutine_label.store import CaptionStore, fetch_row
 from poutine_label.store.layout import LOCKS
 from poutine_label.store.locks import RunLocks
 
-__all__ = ["EngineActor", "RayCaptionRun", "engine_resources"]
+__all__ = ["EngineActor", "RayCaptionRun", "RayExecutor", "engine_resources"]
 
 STOP_CHECK_S = 0.5  # how often a reader task looks for the stop marker
-DEFAULT_BATCH = 64
+DEFAULT_BATCH = 64  # --ray-batch-size without --max-in-flight (the engine's bound is not known here)
+BATCHES_PER_ACTOR = 16  # batches an engine actor holds at once (ray.data.llm: max_concurrent_batches)
+BATCH_SHARE = 4  # the default batch: a quarter of --max-in-flight, so the batches held are 4 x the bound
+READER_BLOCK_BYTES = 1 << 20  # Ray Data's target block size for the reader tasks' rows (see _dataset)
+ROOM_WAIT_S = 0.02  # how long an actor's pump waits on the engine while its stream has room
 DEFAULT_ACTOR_CPUS = 1.0  # what an engine actor reserves (--cpus-per-actor)
 READER_CPUS = 1.0  # what a reader task reserves (Ray's default for a task)
 
@@ -162,137 +175,259 @@ def decode_event(payload: bytes) -> Event:
     return event
 
 
+DUPLICATE = "duplicate"  # the kind of a row for a frame listed again in its partition
+
+
 def partition_events(
     row: dict[str, Any], *, spec: Any, partitions: int, limit: int | None, stop_path: str
 ) -> Iterator[dict[str, Any]]:
-    """Stage 2: the events of one partition, until the stop marker appears (or ``limit`` jobs)."""
+    """Stage 2: the events of one partition, until the stop marker appears (or ``limit`` jobs). A
+    frame listed again is one small ``duplicate`` row: it reaches no engine."""
     ray = require_ray()
     feed: FeedSpec = ray.get(spec) if isinstance(spec, ray.ObjectRef) else spec
     jobs, checked = 0, time.monotonic()
+    listing = FirstListing()
+    node = ray.get_runtime_context().get_node_id()  # the run record names the nodes that read
     for event in frame_events(feed, int(row["partition"]), partitions):
         if time.monotonic() - checked >= STOP_CHECK_S:
             checked = time.monotonic()
             if os.path.exists(stop_path):
                 return
+        if listing.again(event):
+            yield {"kind": DUPLICATE, "payload": b"", "node": node}
+            continue
         if isinstance(event, JobEvent):
             if limit is not None and jobs >= limit:
                 return
             jobs += 1
-        yield encode_event(event)
+        yield {**encode_event(event), "node": node}
 
 
 # ----------------------------------------------------------------------------- engine actors
-_COUNTERS = tuple(k for k, v in RunReport("").to_json().items() if isinstance(v, int))
-
-
-def _counters(report: RunReport) -> dict[str, int]:
-    return {k: getattr(report, k) for k in _COUNTERS}
-
-
 def _report_change(report: RunReport, step: Callable[[], None]) -> tuple[dict[str, int], list[str]]:
     """Run ``step``; returns what it changed in ``report``: the counters, and the rows not stored."""
-    before, listed = _counters(report), len(report.not_stored)
+    before, listed = report.counters(), len(report.not_stored)
     step()
-    delta = {k: v - before[k] for k, v in _counters(report).items() if v != before[k]}
+    delta = {k: v - before[k] for k, v in report.counters().items() if v != before[k]}
     return delta, report.not_stored[listed:]
+
+
+@dataclass
+class _Batch:
+    """One batch an actor holds: its outcome rows and the caption ids still to answer."""
+
+    events: list[tuple[str, bytes]]
+    readers: set[str] = field(default_factory=set)  # the nodes whose reader tasks made its rows
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    waiting: set[str] = field(default_factory=set)
+    submitted: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
+    waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]] | None = None  # the call's
+
+    def release(self) -> None:
+        """Hand the batch back to its call (from the pump thread)."""
+        self.done.set()
+        if self.waiter is not None:
+            loop, future = self.waiter
+            loop.call_soon_threadsafe(_resolve, future)
+
+
+def _resolve(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
 
 
 class EngineActor:
     """Stage 3, one per ``--engine-actors``: the engine, the answer policy and a writer of its own.
 
-    The writing is the local run's (:meth:`CaptionRun._write_answer`: the caption and its checks
-    in one group, or a failure), on a :class:`CaptionRun` of the driver's run id that only writes.
+    An async actor, as ``ray.data.llm``'s engine stage: Ray Data runs up to ``BATCHES_PER_ACTOR``
+    calls at once on the actor's event loop (and, within one task, several of its batches). Each
+    call hands its rows to the actor's one pump thread and awaits them; the pump owns the engine
+    stream and the writer: it admits the jobs of every batch it holds into the one stream (while
+    fewer than the in-flight bound are in flight), writes each answer as it finishes
+    (:class:`~poutine_label.pipeline.writing.AnswerWriter`, the local run's writing, with the
+    driver's run id and provenance) and returns a batch to its call, flushed, the moment its last
+    answer is written. So the engine never drains at a batch's end: the next batches' jobs are
+    already in the stream.
     """
 
     def __init__(self, config: RunConfig, run_id: str, stop_path: str = "") -> None:
-        self.run = CaptionRun(config, run_id=run_id)
         self.config = config
         self.stop_path = stop_path
         self.writer_id = f"{run_id}-a{uuid.uuid4().hex[:8]}"
         store = CaptionStore.open(config.store)
-        self.writer = store.writer(
+        writer = store.writer(
             self.writer_id, flush_rows=config.flush_rows, flush_seconds=config.flush_seconds
         )
+        self.report = RunReport(run_id)  # what this actor wrote; the driver sums the deltas
+        self.answers = AnswerWriter(writer, self.report, self._provenance)
+        self._engine: Engine | None = None
+        self._engine_info: dict[str, Any] = {}
+        self._prov: Provenance | None = None
         self.answering = AnswerStream(
-            self.run._engine_for_run,
+            self._load_engine,
             max_in_flight=config.max_in_flight,
             retry=config.retry,
             sampling=config.sampling,
-            schema=self.run.schema,
+            schema=published_schema(),
             on_answer=self._on_answer,
         )
-        self._outcomes: dict[str, dict[str, Any]] = {}
+        self._owner: dict[str, tuple[_Batch, dict[str, Any]]] = {}  # caption id -> its batch and row
+        self._inbox: list[_Batch] = []
+        self._held: list[_Batch] = []  # taken by the pump, not yet returned
+        self._wake = threading.Condition()
+        self._failure: BaseException | None = None
+        self._closed = False
+        self._where = {
+            "writer": self.writer_id,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "node": require_ray().get_runtime_context().get_node_id(),
+        }
+        self._pump = threading.Thread(target=self._pump_main, daemon=True, name="engine-pump")
+        self._pump.start()
 
-    def _on_answer(self, job: Job, answer: Answer) -> None:
-        delta, not_stored = _report_change(
-            self.run.report, lambda: self.run._write_answer(job, answer, self.writer)
-        )
-        outcome = self._outcomes.setdefault(job.caption_id, {"delta": {}, "not_stored": []})
-        for key, value in delta.items():
-            outcome["delta"][key] = outcome["delta"].get(key, 0) + value
-        outcome["not_stored"] += not_stored
-
-    def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
-        if self.stop_path and os.path.exists(self.stop_path):
+    # ------------------------------------------------------------------ calls (Ray's threads)
+    async def __call__(self, batch: dict[str, Any]) -> dict[str, list[str]]:
+        if self._stopped():
             return {"outcome": []}  # the run was stopped: admit nothing more (its frames stay to do)
-        try:
-            rows = self._answer(batch)
-        except PoutineError as exc:
+        loop = asyncio.get_running_loop()
+        held = _Batch(
+            list(zip(batch["kind"], (bytes(p) for p in batch["payload"]), strict=True)),
+            {str(n) for n in batch["node"]},
+            waiter=(loop, loop.create_future()),
+        )
+        with self._wake:
+            queued = self._failure is None
+            if queued:
+                self._inbox.append(held)
+                self._wake.notify()
+        if queued:
+            assert held.waiter is not None
+            await held.waiter[1]
+        failure = self._failure
+        if isinstance(failure, PoutineError):
             # Ray Data hands the driver a UserCodeException without its cause: the error travels as
             # a row, after what was answered is written (as the local run keeps it).
-            self.writer.flush()
-            error = {"type": type(exc).__name__, "message": str(exc), "hint": exc.hint}
-            rows = [{"kind": "error", "error": error}]
-        return {"outcome": [json.dumps(r, default=str) for r in rows]}
+            error = {"type": type(failure).__name__, "message": str(failure), "hint": failure.hint}
+            return {"outcome": [json.dumps({"kind": "error", "error": error})]}
+        if failure is not None:
+            raise failure
+        return {"outcome": [json.dumps(r, default=str) for r in held.rows]}
 
-    def _answer(self, batch: dict[str, Any]) -> list[dict[str, Any]]:
-        rows: list[dict[str, Any]] = []
-        run_id = self.run.run_id
-        for payload in batch["payload"]:
-            event = decode_event(bytes(payload))
-            row: dict[str, Any] = {"kind": event.kind, "delta": {}}
-            if isinstance(event, IssueEvent):
-                issue: ReaderIssue = event.issue
-                row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
-                row["issue_text"] = str(issue)
-                if not self.config.strict:  # --strict: the driver stops at the first one
-                    self.writer.add("frames", issue_row(issue, self.config.dataset, run_id))
-            elif isinstance(event, SkippedEvent):
-                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
-            elif isinstance(event, JobEvent):
-                job: Job = event.job
-                self.writer.add("frames", {**event.frame_row, "run_id": run_id})
-                submitted = self.answering.submit(job)
-                row["delta"] = {"submitted": 1} if submitted else {"duplicates": 1}
-                if submitted:
-                    row["caption_id"] = job.caption_id
-            rows.append(row)
-        self.answering.drain()  # every job of the batch is answered before the batch returns
-        self.writer.flush()  # ... and stored: a dead actor loses at most the batch it holds
-        delta, not_stored = _report_change(self.run.report, lambda: self.run._count_rejected(self.writer))
-        for row in rows:
-            outcome = self._outcomes.pop(row.pop("caption_id", ""), None)
-            if outcome is not None:
-                for key, value in outcome["delta"].items():
-                    row["delta"][key] = row["delta"].get(key, 0) + value
-                row["not_stored"] = outcome["not_stored"]
-        rows.append(
+    def _stopped(self) -> bool:
+        return bool(self.stop_path) and os.path.exists(self.stop_path)
+
+    # ------------------------------------------------------------------ the pump (one thread)
+    def _pump_main(self) -> None:
+        try:
+            while not self._closed:
+                with self._wake:
+                    if not self._inbox and not self.answering.in_flight:
+                        self._wake.wait(WAIT_S)
+                    taken, self._inbox = self._inbox, []
+                for held in taken:
+                    self._admit(held)
+                # Nothing more to admit now: a partial chunk goes to a chunk-only engine. A stream
+                # with room is looked at often, so that a batch that comes meanwhile starts soon.
+                wait = WAIT_S if not self.answering.has_room else ROOM_WAIT_S
+                self.answering.step(wait, flush=not self._inbox)
+        except BaseException as exc:  # every call waiting gets it; what was answered is written
+            with self._wake:
+                self._failure = exc
+                with contextlib.suppress(Exception):
+                    self.answers.writer.flush()
+                for held in [*self._held, *self._inbox]:
+                    held.release()
+
+    def _admit(self, held: _Batch) -> None:
+        """Write the batch's frames and submit its jobs (waiting, and writing answers of every
+        batch held, while the stream is full)."""
+        self._held.append(held)
+        if self._stopped():  # taken before the stop, not yet admitted: its frames stay to do
+            held.submitted = True
+            self._finish(held)
+            return
+        for kind, payload in held.events:
+            if kind == DUPLICATE:
+                held.rows.append({"kind": DUPLICATE, "delta": {"duplicates": 1}})
+                continue
+            row = self._admit_event(held, decode_event(payload))
+            held.rows.append(row)
+        held.events = []  # the prompts are in the stream now (or answered)
+        held.submitted = True
+        self._finish(held)
+
+    def _admit_event(self, held: _Batch, event: Event) -> dict[str, Any]:
+        row: dict[str, Any] = {"kind": event.kind, "delta": {}}
+        if isinstance(event, IssueEvent):
+            issue: ReaderIssue = event.issue
+            row["issue"] = {"file": issue.file, "record": issue.record, "reason": issue.reason}
+            row["issue_text"] = str(issue)
+            if not self.config.strict:  # --strict: the driver stops at the first one
+                self.answers.issue(issue, self.config.dataset)
+        elif isinstance(event, SkippedEvent):
+            self.answers.frame(event.frame_row)
+        elif isinstance(event, JobEvent):
+            job: Job = event.job
+            self.answers.frame(event.frame_row)
+            if job.caption_id in self._owner:  # the same caption id is in flight
+                row["delta"] = {"duplicates": 1}
+                return row
+            row["delta"] = {"submitted": 1}
+            held.waiting.add(job.caption_id)
+            self._owner[job.caption_id] = (held, row)
+            self.answering.submit(job)
+        return row
+
+    def _on_answer(self, job: Job, answer: Answer) -> None:
+        delta, not_stored = _report_change(self.report, lambda: self.answers.answer(job, answer))
+        held, row = self._owner.pop(job.caption_id)
+        for key, value in delta.items():
+            row["delta"][key] = row["delta"].get(key, 0) + value
+        row["not_stored"] = row.get("not_stored", []) + not_stored
+        held.waiting.discard(job.caption_id)
+        self._finish(held)
+
+    def _finish(self, held: _Batch) -> None:
+        """A batch whose jobs are all answered: flushed (a dead actor loses at most the batches it
+        holds), then handed back to its call with the rows the flush refused."""
+        if not held.submitted or held.waiting or held.done.is_set():
+            return
+        self.answers.writer.flush()
+        delta, not_stored = _report_change(self.report, self.answers.count_rejected)
+        held.rows.append(
             {
                 "kind": "batch",
                 "delta": delta,
                 "not_stored": not_stored,
-                "engine_info": self.run._engine_info,
-                "actor": {"writer": self.writer_id, "pid": os.getpid(), "host": socket.gethostname()},
+                "engine_info": self._engine_info,
+                "actor": self._where,
+                "readers": sorted(held.readers),
             }
         )
-        return rows
+        self._held.remove(held)
+        held.release()
+
+    def _load_engine(self) -> Engine:
+        if self._engine is None:
+            self._engine = load_engine(self.config)
+            self._engine_info = self._engine.info()
+        return self._engine
+
+    def _provenance(self) -> Provenance:
+        if self._prov is None:
+            self._prov = build_provenance(self.config, self.report.run_id, self._engine_info)
+        return self._prov
 
     def __del__(self) -> None:
+        self._closed = True
         try:
+            self._pump.join(timeout=2 * WAIT_S)
             self.answering.close()
-            self.writer.close()
-            if self.run._engine is not None:
-                self.run._engine.close()
+            self.answers.writer.close()
+            if self._engine is not None:
+                self._engine.close()
         except Exception:  # shutting down: nothing to report to
             pass
 
@@ -378,6 +513,18 @@ def reader_slots(config: RunConfig, actor: Mapping[str, Any], cluster: Mapping[s
     return int(free // READER_CPUS)
 
 
+def batch_size(config: RunConfig) -> int:
+    """The frames of one engine actor's batch (``--ray-batch-size``): by default a quarter of
+    ``--max-in-flight``, so that the ``BATCHES_PER_ACTOR`` batches an actor holds are four times the
+    in-flight bound, and the stream stays full while the last answers of many batches come in (a
+    batch is held until its slowest answer)."""
+    if config.ray_batch_size:
+        return config.ray_batch_size
+    if config.max_in_flight:
+        return max(1, -(-config.max_in_flight // BATCH_SHARE))
+    return DEFAULT_BATCH
+
+
 def placement_group_strategy(bundles: int) -> dict[str, Any]:
     """One engine actor's scheduling: a new placement group of ``bundles`` GPU bundles, packed,
     that vLLM's ``ray`` executor backend places its tensor/pipeline-parallel workers in."""
@@ -442,18 +589,25 @@ def _poutine_error(exc: BaseException) -> PoutineError | None:
 
 
 # ----------------------------------------------------------------------------- the driver
-class RayCaptionRun(CaptionRun):
+class RayCaptionRun(RunBase):
     """The driver of a Ray run: locks, done set, the pipeline, the outcomes, the run record."""
+
+    name: ClassVar[str] = "ray"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._cluster: dict[str, Any] = {}
         self._actors: dict[str, dict[str, Any]] = {}
+        self._reader_nodes: set[str] = set()
 
     def _run_record(self, started_at: str) -> dict[str, Any]:
         record = super()._run_record(started_at)
         record["executor"] = "ray"
-        record["cluster"] = {**self._cluster, "engine_actors": list(self._actors.values())}
+        record["cluster"] = {
+            **self._cluster,
+            "engine_actors": list(self._actors.values()),
+            "reader_nodes": sorted(self._reader_nodes),
+        }
         return record
 
     def _connect(self, ray: Any) -> bool:
@@ -473,6 +627,10 @@ class RayCaptionRun(CaptionRun):
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = False  # the run's own progress, fed from the actors
         context.print_on_execution_start = False
+        # Small blocks out of the readers: a task of the actors' stage gets one bundle of blocks
+        # and calls the actor for its batches one after another, so blocks of many batches would
+        # let an actor hold only as many batches as there are reader blocks in flight.
+        context.target_max_block_size = READER_BLOCK_BYTES
         actor = engine_resources(cfg, float(resources.get("GPU", 0)))
         readers = min(partitions, reader_slots(cfg, actor, resources))  # checked before the run began
         units = ray.data.from_items(
@@ -499,8 +657,14 @@ class RayCaptionRun(CaptionRun):
                 "stop_path": str(stop_path),
             },
             **placement,
-            batch_size=cfg.ray_batch_size or cfg.max_in_flight or DEFAULT_BATCH,
-            compute=ray.data.ActorPoolStrategy(size=cfg.engine_actors),
+            batch_size=batch_size(cfg),
+            # Several batches per actor at once (as ray.data.llm's max_concurrent_batches: an async
+            # actor), all feeding the actor's one stream; Ray sends the next ones ahead.
+            compute=ray.data.ActorPoolStrategy(
+                size=cfg.engine_actors,
+                max_concurrent_calls_per_actor=BATCHES_PER_ACTOR,
+                max_tasks_in_flight_per_actor=2 * BATCHES_PER_ACTOR,
+            ),
             num_gpus=actor["num_gpus"],
             num_cpus=actor["num_cpus"],
             # Restarts of a dead actor and re-runs of its batches: Ray Data's defaults for an actor
@@ -527,6 +691,7 @@ class RayCaptionRun(CaptionRun):
         elif kind == "batch":
             self._engine_info = outcome["engine_info"] or self._engine_info
             self._actors[outcome["actor"]["writer"]] = outcome["actor"]
+            self._reader_nodes.update(outcome.get("readers", []))
         for key, value in outcome.get("delta", {}).items():
             setattr(report, key, getattr(report, key) + value)
         report.not_stored += outcome.get("not_stored", [])
@@ -600,3 +765,12 @@ class RayCaptionRun(CaptionRun):
         if self.report.status == "interrupted":
             raise RunInterrupted(self.report, stop.signum)
         return self.report
+
+
+class RayExecutor:
+    """``run --executor ray``: a :class:`RayCaptionRun` driving a Ray Data pipeline."""
+
+    name: ClassVar[str] = "ray"
+
+    def execute(self, config: RunConfig, progress: ProgressCallback | None) -> RunReport:
+        return RayCaptionRun(config, progress=progress).execute()

@@ -17,6 +17,8 @@ out: :attr:`CaptionStore.left_out`, and a :class:`StoreWarning` for the first tw
 * ``frames``: the latest status of each frame a run saw (queued, skipped with a reason, bad input);
 * ``runs``: one provenance record per run and shard;
 * ``checks``: the audit rule outcomes (pass, flag, skip) of each caption's latest audit;
+* ``reviews``: the latest verdict of each reviewer on each caption (``poutine-label review``);
+* ``review_log``: every verdict ever stored (append-only: a second verdict adds a row);
 * ``flags``: the checks of ``checks`` that flagged (``poutine_label.audit.rules``);
 * ``current_captions``: the current caption of each frame and configuration (model, prompt,
   schema, sampling, image policy): of a caption and its re-labels (``run --redo flagged``), the
@@ -74,7 +76,7 @@ from poutine_label.store.migrations import migrate
 from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
-__all__ = ["CaptionStore", "StoreWarning", "StoreWriter"]
+__all__ = ["VIEWS", "CaptionStore", "StoreWarning", "StoreWriter", "view_columns"]
 
 
 class StoreWarning(UserWarning):
@@ -96,6 +98,11 @@ _VIEW_SQL = {
         "SELECT * FROM {src} QUALIFY rank() OVER "
         "(PARTITION BY caption_id ORDER BY audited_at DESC, audit_id DESC) = 1"
     ),
+    "review_log": "SELECT * FROM {src}",
+    "reviews": (
+        "SELECT * FROM {src} QUALIFY row_number() OVER "
+        "(PARTITION BY caption_id, reviewer ORDER BY reviewed_at DESC, review_id DESC) = 1"
+    ),
 }
 _SOURCE_TABLE = {
     "captions": "captions",
@@ -103,6 +110,8 @@ _SOURCE_TABLE = {
     "failures": "failures",
     "frames": "frames",
     "checks": "checks",
+    "review_log": "reviews",
+    "reviews": "reviews",
 }
 # Views over views, created after the ones above.
 _DERIVED_VIEW_SQL = {
@@ -114,6 +123,15 @@ _DERIVED_VIEW_SQL = {
         "created_at DESC, run_id DESC) = 1"
     ),
 }
+
+# The views ``connect`` creates, the ones users query (``inspect sql``); the tables it registers
+# to stand for a table without parts (``_empty_*``, ``_columns_*``) are internal.
+VIEWS: tuple[str, ...] = tuple(sorted((*_VIEW_SQL, *_DERIVED_VIEW_SQL, "runs")))
+
+
+def view_columns(con: duckdb.DuckDBPyConnection, view: str) -> list[str]:
+    """The column names of a view (or table) of ``con``, in order."""
+    return [row[0] for row in con.execute(f'DESCRIBE "{view}"').fetchall()]
 
 
 def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], batch_size: int) -> Any:
@@ -137,7 +155,7 @@ def _sql_list(paths: list[Path]) -> str:
 
 def _add_missing_columns(con: duckdb.DuckDBPyConnection, view: str, sql: str, table: str) -> None:
     """Parts written before a column existed lack it: the view gets it as typed NULLs."""
-    have = {row[0] for row in con.execute(f"DESCRIBE {view}").fetchall()}
+    have = set(view_columns(con, view))
     missing = [name for name in SCHEMAS[table].names if name not in have]
     if not missing:
         return

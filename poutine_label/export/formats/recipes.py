@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from poutine_label.budget import BYTE_BOUND
 from poutine_label.export.formats.base import write_text_file
 from poutine_label.export.lengths import TRAINED_MODEL
 
@@ -132,7 +133,7 @@ class RecipeInput:
         return Limits(
             max(int(n["longest_sample_tokens"]) for n in lengths),
             max(int(n["longest_prompt_tokens"]) for n in lengths),
-            counted.pop() if len(counted) == 1 else "upper bound (UTF-8 bytes)",
+            counted.pop() if len(counted) == 1 else BYTE_BOUND,
         )
 
     def base_model(self) -> str:

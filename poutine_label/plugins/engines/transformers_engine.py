@@ -39,7 +39,13 @@ from pydantic import BeforeValidator, Field, model_validator
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
 from poutine_label.hashing import canonical_json
 from poutine_label.plugins import Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.common import dtype_name, model_revision, package_version
+from poutine_label.plugins.engines.common import (
+    dtype_name,
+    model_revision,
+    model_unavailable,
+    package_version,
+    require_model,
+)
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "transformers"
@@ -75,9 +81,7 @@ class TransformersOptions(PluginOptions):
     @classmethod
     def parse(cls, options: dict[str, Any]) -> TransformersOptions:
         """Coerce CLI strings (a bad option is a :class:`ConfigError` naming it)."""
-        parsed = TransformersEngine.parse_options(dict(options))
-        assert isinstance(parsed, TransformersOptions)
-        return parsed
+        return TransformersEngine.parse_options(dict(options))
 
     @model_validator(mode="after")
     def _pixel_bounds(self) -> TransformersOptions:
@@ -106,12 +110,10 @@ def _adapt_messages(messages: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
     return out
 
 
-class TransformersEngine(Engine):
+class TransformersEngine(Engine[TransformersOptions]):
     """Hugging Face transformers in this process, with xgrammar JSON-schema constrained decoding."""
 
     description: ClassVar[str] = "in-process transformers: small models on CPU or one GPU, xgrammar JSON"
-    Options: ClassVar[type[PluginOptions]] = TransformersOptions
-    options: TransformersOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (TransformersOptions)
@@ -137,10 +139,14 @@ class TransformersEngine(Engine):
         self.dtype = self._resolve_dtype(self.options.dtype)
         self._grammars: dict[str, Any] = {}
         try:
+            require_model(config.model, self.options.revision)
             self._load()
         except (ConfigError, EngineError):
             raise
         except Exception as exc:
+            unavailable = model_unavailable(config.model, exc, self.options.revision)
+            if unavailable is not None:
+                raise unavailable from exc
             raise EngineError(
                 f"transformers could not load {config.model!r}: {type(exc).__name__}: {exc}",
                 hint="check the model folder or hub id (HF_HUB_OFFLINE=1 needs a local copy)",

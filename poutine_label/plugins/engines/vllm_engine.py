@@ -102,7 +102,12 @@ from pydantic import BeforeValidator, Field, field_validator, model_validator
 from poutine_label.errors import ConfigError, EngineError, MissingExtraError
 from poutine_label.hashing import canonical_json
 from poutine_label.plugins import AsyncEngine, Engine, EngineConfig, GenerationRequest, GenerationResult
-from poutine_label.plugins.engines.common import dtype_name, model_revision, package_version
+from poutine_label.plugins.engines.common import (
+    dtype_name,
+    model_revision,
+    model_unavailable,
+    package_version,
+)
 from poutine_label.plugins.options import OptionError, PluginOptions, lower
 
 EXTRA = "vllm"
@@ -220,9 +225,7 @@ class VllmOptions(PluginOptions):
     @classmethod
     def parse(cls, options: Mapping[str, Any]) -> VllmOptions:
         """Coerce CLI strings, apply the preset, let explicit options override it."""
-        parsed = VllmEngine.parse_options(dict(options))
-        assert isinstance(parsed, VllmOptions)
-        return parsed
+        return VllmEngine.parse_options(dict(options))
 
     @model_validator(mode="before")
     @classmethod
@@ -564,14 +567,12 @@ async def render_chat(api: VllmApi, llm: Any, conversation: list[dict[str, Any]]
 VLLM_DEFAULT_MAX_NUM_SEQS = 256
 
 
-class VllmEngine(AsyncEngine, Engine):
+class VllmEngine(AsyncEngine, Engine[VllmOptions]):
     """vLLM in this process: ``AsyncLLM`` with PIL images and JSON-schema structured outputs, streamed."""
 
     description: ClassVar[str] = (
         "vLLM (GPU): one long-lived AsyncLLM, requests streamed, chat rendering, compact schema JSON"
     )
-    Options: ClassVar[type[PluginOptions]] = VllmOptions
-    options: VllmOptions
 
     def __init__(self, config: EngineConfig) -> None:
         super().__init__(config)  # converts config.options into self.options (VllmOptions)
@@ -617,7 +618,7 @@ class VllmEngine(AsyncEngine, Engine):
         except (ConfigError, EngineError):
             raise
         except Exception as exc:
-            self._start_error = EngineError(
+            self._start_error = model_unavailable(self.model, exc, self.options.revision) or EngineError(
                 f"vLLM could not start {self.model!r}: {type(exc).__name__}: {exc}",
                 hint="check the model id or folder, tensor_parallel_size against the visible GPUs, "
                 "and max_model_len/gpu_memory_utilization against GPU memory",
