@@ -15,7 +15,13 @@ from export_fixtures import export, wod_dataset, wod_store
 from bench.trainer_probe import recipe_settings
 from bench.trainer_smoke import OVERRIDES, PROBED, RECIPES, TASKS
 from poutine_label.export.formats import WRITERS
-from poutine_label.export.formats.recipes import PROMPT_LIMIT, SAMPLE_LIMIT, TRAINERS, limit_for
+from poutine_label.export.formats.recipes import (
+    PROMPT_LIMIT,
+    SAMPLE_LIMIT,
+    TRAINERS,
+    limit_for,
+    poutine_label_requirement,
+)
 
 REPO = Path(__file__).parent.parent
 
@@ -83,7 +89,17 @@ def test_every_export_writes_its_recipe_and_the_recipe_covers_every_export_of_th
         assert Path(path).exists() or Path(path).is_relative_to(runs), path
     version = TRAINERS[fmt]
     assert f"{version.title} {version.version}" in text and f"'{version.requirement}'" in text
-    assert re.search(r"pip install .* poutine-label\n", text)  # the rewards and the recipe import it
+    # the rewards and the recipe import poutine-label: installed as this one was
+    assert re.search(r"pip install .* " + re.escape(poutine_label_requirement()) + "\n", text)
+
+
+def test_the_recipe_installs_poutine_label_as_it_was_installed():
+    """An editable checkout (as here, and in CI) is ``-e`` its folder, the folder this package is in."""
+    import poutine_label
+
+    line = poutine_label_requirement()
+    assert line.startswith("-e ")
+    assert Path(shlex.split(line)[1]).resolve() == Path(poutine_label.__file__).resolve().parents[1]
 
 
 def _limits(fmt: str, text: str) -> tuple[list[int], list[int]]:

@@ -14,14 +14,17 @@ and a GRPO export into one folder give one recipe with both stages.
 
 from __future__ import annotations
 
+import json
 import math
 import pprint
 import shlex
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from poutine_label import __version__
 from poutine_label.budget import BYTE_BOUND
 from poutine_label.export.formats.base import write_text_file
 from poutine_label.export.lengths import TRAINED_MODEL
@@ -42,9 +45,28 @@ class Trainer:
         return f"{self.package}=={self.version}"
 
     def pip_line(self) -> str:
-        """The install line of the recipe: the trainer, what it lacks, and poutine-label (its rewards)."""
+        """The install line of the recipe: the trainer, what it lacks, and poutine-label (its rewards)
+        as this export's poutine-label was installed (:func:`poutine_label_requirement`)."""
         extras = " ".join(self.extras)
-        return f"pip install '{self.requirement}' {extras + ' ' if extras else ''}poutine-label"
+        return (
+            f"pip install '{self.requirement}' {extras + ' ' if extras else ''}{poutine_label_requirement()}"
+        )
+
+
+def poutine_label_requirement() -> str:
+    """How to install the poutine-label that wrote the recipe: ``-e DIR`` for a checkout installed
+    editable (its folder, from the distribution's ``direct_url.json``, PEP 610), a quoted local
+    folder or URL it was installed from, else ``poutine-label==VERSION``."""
+    try:
+        text = metadata.distribution("poutine-label").read_text("direct_url.json")
+        direct = json.loads(text) if text else {}
+    except (metadata.PackageNotFoundError, ValueError):
+        direct = {}
+    url = direct.get("url") if isinstance(direct, dict) else None
+    if isinstance(url, str) and url.startswith("file://"):
+        folder = shlex.quote(url.removeprefix("file://"))
+        return f"-e {folder}" if (direct.get("dir_info") or {}).get("editable") else folder
+    return f"'poutine-label=={__version__}'"
 
 
 # The versions table (format -> trainer). Bump a version here, then run python -m bench.trainer_smoke.
