@@ -3,6 +3,7 @@ is byte for byte the previous in-memory index's, on stores read in many batches.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +58,16 @@ def test_export_output_is_byte_identical_to_the_in_memory_index(
     streamed = CaptionIndex.load(CaptionStore.open(store))
     assert isinstance(streamed.by_key, CaptionRows) and len(streamed) >= 3 * captions_module.BATCH_ROWS
     args = ["sft", "--store", str(store), "--format", fmt, "--fraction", "0.5", "--seed", "3"]
-    new = export(*args, "--out", str(tmp_path / "new"))
+    # Both into the same folder, one after the other: the recipe and the summary name the folder.
+    out = tmp_path / "out"
+    new = export(*args, "--out", str(out))
+    new_files = _files(out)
+    shutil.rmtree(out)
     with monkeypatch.context() as patch:
         patch.setattr(CaptionIndex, "load", classmethod(lambda cls, s, **kw: previous_load(s, **kw)))
-        old = export(*args, "--out", str(tmp_path / "old"))
+        old = export(*args, "--out", str(out))
     assert new == old and new["cot"] > 0
-    assert _files(tmp_path / "new") == _files(tmp_path / "old")
+    assert new_files == _files(out)
 
 
 def test_the_keyed_rows_are_the_in_memory_rows(tmp_path_factory, small_batches):
