@@ -31,8 +31,9 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
+from poutine_label.audit.pool import ChecksParts, audit_batches
 from poutine_label.audit.rules import RULES, RULES_HASH, RULES_VERSION, audit_caption
-from poutine_label.store import CaptionStore, StoreWriter, arrow_batches
+from poutine_label.store import CaptionStore, arrow_batches, cap_memory
 
 AUDIT_COLUMNS = (
     "caption_id",
@@ -110,30 +111,34 @@ def unaudited_count(store: CaptionStore) -> int:
     return int(con.execute(unaudited_sql("count(*)"), UNAUDITED_PARAMS).fetchall()[0][0])
 
 
-def audit_store(store: CaptionStore, *, everything: bool = False, batch_size: int = 2048) -> AuditReport:
-    """Audit the store's captions not audited under the current rules (every caption with ``everything``)."""
+def audit_store(
+    store: CaptionStore, *, everything: bool = False, batch_size: int = 2048, workers: int = 1
+) -> AuditReport:
+    """Audit the store's captions not audited under the current rules (every caption with ``everything``).
+
+    The captions stream in Arrow batches, in no particular order (a sort of the whole table would
+    only cost memory: the checks are a set), through :func:`~poutine_label.audit.batch.audit_batch`
+    on ``workers`` processes (:mod:`poutine_label.audit.pool`). More than one starts worker
+    processes with ``spawn``, which re-imports the caller's ``__main__``: a script that asks for
+    them keeps its work under ``if __name__ == "__main__":`` (the CLI does; a library caller gets
+    one, this process, unless it asks).
+    """
     report = AuditReport(new_audit_id(), RULES_HASH)
-    con = store.connect()
+    con = cap_memory(store.connect())
     total = int(con.execute("SELECT count(*) FROM captions").fetchall()[0][0])
     columns = ", ".join(AUDIT_COLUMNS)
     if everything:
-        sql, params = f"SELECT {columns} FROM captions ORDER BY caption_id", []
+        sql, params = f"SELECT {columns} FROM captions", []
     else:
-        sql, params = unaudited_sql(columns) + " ORDER BY caption_id", UNAUDITED_PARAMS
-    writer = StoreWriter(store.root, report.audit_id, flush_rows=50_000, flush_seconds=3600.0)
+        sql, params = unaudited_sql(columns), UNAUDITED_PARAMS
     audited_at = datetime.now(UTC)
-    try:
-        for batch in arrow_batches(con, sql, params, batch_size):
-            for caption in batch.to_pylist():
-                rows = check_rows(caption, report.audit_id, audited_at)
-                with writer.group():  # one caption's checks in one part
-                    writer.add_many("checks", rows)
-                flags = sum(r["status"] == "flag" for r in rows)
-                report.audited += 1
-                report.flags += flags
-                report.flagged += flags > 0
-    finally:
-        writer.close()
+    with ChecksParts(store.root, report.audit_id) as parts:
+        batches = arrow_batches(con, sql, params, batch_size)
+        for done in audit_batches(batches, report.audit_id, audited_at, workers):
+            parts.add(done.checks)
+            report.audited += done.audited
+            report.flags += done.flags
+            report.flagged += done.flagged
     report.already_current = total - report.audited
     return report
 

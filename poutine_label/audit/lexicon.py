@@ -27,6 +27,7 @@ not yet audited under the current rules.
 
 from __future__ import annotations
 
+import bisect
 import re
 from dataclasses import dataclass
 from functools import cache
@@ -301,15 +302,78 @@ def _negated(text: str, start: int) -> bool:
     return any(w in NEGATIONS or w.endswith("n't") for w in words)
 
 
+_WORD_START = re.compile(r"(?<![\w-])\w")
+
+
+@cache
+def _letter_matchers() -> dict[str, tuple[re.Pattern[str], list[str]]]:
+    """:func:`_matcher`'s pattern split by the first letter of its terms, in the same order.
+
+    The one big alternation tries all ~180 terms at every word start, which made the lexicon
+    most of an audit's time. Under IGNORECASE an ASCII character matches an ASCII letter only
+    when both lower-case to the same letter, so at a word starting with ASCII ``c`` only the terms
+    starting with ``c`` can match, and in the big pattern's order the first of them that matches
+    wins: the match is the same. A word starting with another character goes to the big pattern.
+    """
+    _, terms = _matcher()
+    by_letter: dict[str, list[str]] = {}
+    for term in terms:
+        by_letter.setdefault(term[0].lower(), []).append(term)
+    out = {}
+    for letter, group in by_letter.items():
+        alts = "|".join(f"(?P<t{i}>{_term_pattern(t)})" for i, t in enumerate(group))
+        out[letter] = (re.compile(rf"(?:{alts})(?![\w-])", re.IGNORECASE), group)
+    return out
+
+
+def _find_terms(text: str) -> list[tuple[int, int, str]]:
+    """(start, end, term) of every match of :func:`_matcher` in ``text``, as ``finditer`` finds them."""
+    pattern, terms = _matcher()
+    letters = _letter_matchers()
+    found = []
+    pos = 0
+    for word in _WORD_START.finditer(text):
+        start = word.start()
+        if start < pos:  # inside the previous match
+            continue
+        first = text[start]
+        if first.isascii():
+            matcher = letters.get(first.lower())
+            if matcher is None:
+                continue
+            m = matcher[0].match(text, start)
+            group = matcher[1]
+        else:
+            m, group = pattern.match(text, start), terms
+        if m is not None:
+            found.append((start, m.end(), group[int(str(m.lastgroup)[1:])]))
+            pos = m.end()
+    return found
+
+
+def _negated_at(text: str, start: int, break_ends: list[int]) -> bool:
+    """:func:`_negated` given the ends of ``_CLAUSE_BREAK``'s matches in the whole ``text``.
+
+    At a mention's start (a word start) the clause breaks found in ``text[:start]`` are those of
+    ``text`` that end by ``start``: a break's match could only run past ``start`` through the
+    space of "and then", and no term starts with "then" (a test holds the lexicon to that).
+    """
+    last = bisect.bisect_right(break_ends, start)
+    clause = text[break_ends[last - 1] if last else 0 : start]
+    words = re.findall(r"[a-z']+", clause.lower().replace("\u2019", "'"))[-NEGATION_WINDOW:]
+    return any(w in NEGATIONS or w.endswith("n't") for w in words)
+
+
 def find_mentions(text: str) -> list[Mention]:
     """Every lexicon term in ``text``, left to right (neutral phrases included, with no classes)."""
-    pattern, terms = _matcher()
+    text = text or ""
     classes = _term_classes()
-    found = []
-    for m in pattern.finditer(text or ""):
-        term = terms[int(str(m.lastgroup)[1:])]
-        found.append(Mention(m.start(), m.end(), m.group(0), term, classes[term], _negated(text, m.start())))
-    return found
+    found = _find_terms(text)
+    break_ends = [m.end() for m in _CLAUSE_BREAK.finditer(text)] if found else []
+    return [
+        Mention(start, end, text[start:end], term, classes[term], _negated_at(text, start, break_ends))
+        for start, end, term in found
+    ]
 
 
 def mentioned_classes(text: str) -> dict[str, list[str]]:

@@ -60,6 +60,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -161,6 +162,12 @@ class Motion:
         return b - a, (b - a) / max(a, SPEED_FLOOR_MPS)
 
     def to_json(self) -> dict[str, Any]:
+        return dict(self.json_fields)
+
+    @cached_property
+    def json_fields(self) -> dict[str, Any]:
+        """What :meth:`to_json` returns, rounded once per motion (not to be modified)."""
+
         def r(v: float | None) -> float | None:
             return None if v is None else round(float(v), 3)
 
