@@ -122,6 +122,13 @@ def test_audit_command_reports_nothing_left_then_reaudits_everything(runner, sto
     assert data["audited"] == 0 and data["already_current"] == 6
     data = json.loads(invoke(runner, "audit", "--store", store, "--all", "--format", "json").stdout)
     assert data["audited"] == 6 and data["flagged"] == 6
+    one = json.loads(
+        invoke(runner, "audit", "--store", store, "--all", "--workers", 1, "--format", "json").stdout
+    )
+    assert {k: one[k] for k in ("audited", "flagged", "flags")} == {
+        k: data[k] for k in ("audited", "flagged", "flags")
+    }
+    assert invoke(runner, "audit", "--store", store, "--workers", 0).exit_code == 2
 
 
 def test_sql_reads_the_views(runner, store):

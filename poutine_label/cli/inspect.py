@@ -152,9 +152,16 @@ def audit(
         bool, typer.Option("--all", help="audit every caption again, not only those not audited yet")
     ] = False,
     fmt: FormatOpt = OutputFormat.table,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, help="processes that run the rules (default: one per core)"),
+    ] = None,
 ) -> None:
     """Audit the captions not audited under the current rules (a run audits what it writes)."""
-    report = audit_store(CaptionStore.open(store), everything=everything).to_json()
+    from poutine_label.audit.pool import default_workers
+
+    n = workers or default_workers()
+    report = audit_store(CaptionStore.open(store), everything=everything, workers=n).to_json()
     if fmt is OutputFormat.json:
         emit_json(report)
         return
