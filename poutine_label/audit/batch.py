@@ -244,8 +244,7 @@ def _evidence_json(evidence: dict[str, Any], fields: dict[str, Any] | None, fiel
                 fields_json[0] = json.dumps(fields, sort_keys=True)
             if not rest:
                 return fields_json[0]
-            head = ", ".join(f"{json.dumps(k)}: {json.dumps(evidence[k], sort_keys=True)}" for k in rest)
-            return "{" + head + ", " + fields_json[0][1:]
+            return "{" + _head_json(evidence, rest) + ", " + fields_json[0][1:]
     return json.dumps(evidence, sort_keys=True)
 
 
@@ -261,3 +260,20 @@ def _table(out: dict[str, list[Any]], audit_id: str, audited_at: datetime) -> pa
         "audited_at": pa.array([audited_at] * n, type=schema.field("audited_at").type),
     }
     return pa.table([columns[name] for name in schema.names], schema=schema)
+
+
+_HEADS: dict[tuple[Any, ...], str] = {}  # ("expected", "keep", "fits", ("keep",)) -> its JSON
+
+
+def _head_json(evidence: dict[str, Any], keys: list[str]) -> str:
+    """The JSON of ``evidence``'s ``keys`` (sorted) without braces; remembered for string values
+    and lists of strings (the trajectory rules' expected label and fitting labels: a few dozen)."""
+    values = [evidence[k] for k in keys]
+    plain = all(type(v) is str or (type(v) is list and all(type(x) is str for x in v)) for v in values)
+    key = tuple(x for k, v in zip(keys, values, strict=True) for x in (k, tuple(v) if type(v) is list else v))
+    if plain and key in _HEADS:
+        return _HEADS[key]
+    head = ", ".join(f"{json.dumps(k)}: {json.dumps(evidence[k], sort_keys=True)}" for k in keys)
+    if plain and len(_HEADS) < 4096:
+        _HEADS[key] = head
+    return head
