@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,8 +31,10 @@ from poutine_label.export.reviewed import ReviewPolicy, apply_reviews, count_use
 from poutine_label.export.samples import Sample, SampleBuilder, rater_reference, validate_sample
 from poutine_label.export.selection import PAPER_CAPTION_SHARE, held_out_scenarios, select_scenario
 from poutine_label.export.source import TRAIN_SPLITS, DatasetSpec, WalkStats, choose_splits, scenario_groups
+from poutine_label.export.spool import SampleSpool
 from poutine_label.export.tmpfiles import is_output_error, remove_stale_temporaries, write_atomic
 from poutine_label.frames import Frame
+from poutine_label.plugins import Reader
 from poutine_label.store import CaptionStore
 
 MANIFEST = "export.json"
@@ -75,7 +77,7 @@ def _clear_stale(out_dir: Path) -> list[str]:
 
 
 def _write_all(
-    make: Callable[[str], FormatWriter], parts: dict[str, list[Sample]]
+    make: Callable[[str], FormatWriter], parts: dict[str, Iterable[Sample]]
 ) -> dict[str, FormatWriter]:
     """A writer per part (``make(split)``): write every part, then move all files into place; a
     failure on the way leaves no temporary behind (files already moved in place are complete)."""
@@ -390,6 +392,32 @@ def sft_summary_line(summary: dict[str, Any]) -> str:
     return "\n".join(lines + reviews_line(summary) + [f"warning: {w}" for w in summary.get("warnings", [])])
 
 
+def _grpo_walk(
+    reader: Reader,
+    splits: Sequence[str],
+    stats: WalkStats,
+    builder: SampleBuilder,
+    lengths: LengthMeter,
+    spool: SampleSpool,
+) -> Counter[str]:
+    """Build, check and measure the GRPO sample of every rated frame into ``spool``; the samples'
+    categories."""
+    categories: Counter[str] = Counter()
+    for scenario, frames in scenario_groups(reader, splits, stats):
+        for frame in frames:
+            ref = rater_reference(frame)
+            if ref is None:
+                continue
+            sample = _built(stats, frame, builder.grpo, ref)
+            if sample is None:
+                continue
+            validate_sample(sample)
+            lengths.add(sample)
+            spool.add(scenario, sample)
+            categories[sample.category or "uncategorised"] += 1
+    return categories
+
+
 def export_grpo(
     out_dir: Path,
     spec: DatasetSpec,
@@ -418,35 +446,29 @@ def export_grpo(
     builder = SampleBuilder(ImageWriter(out_dir, max_size), conditioning.intent, conditioning.past)
     lengths = LengthMeter.for_images(builder.images, tokenizer)
     stats = WalkStats()
-    by_scenario: dict[str, list[Sample]] = {}
-    for scenario, frames in scenario_groups(reader, chosen_splits, stats):
-        for frame in frames:
-            ref = rater_reference(frame)
-            if ref is None:
-                continue
-            sample = _built(stats, frame, builder.grpo, ref)
-            if sample is None:
-                continue
-            validate_sample(sample)
-            lengths.add(sample)
-            by_scenario.setdefault(scenario, []).append(sample)
-    if not by_scenario:
-        raise ConfigError(
-            f"no frame of {spec.dataset} ({', '.join(chosen_splits)}) has rated trajectories",
-            hint="GRPO needs WOD-E2E validation frames (the reader keeps them unless rated_frames=0)",
-        )
-    if held_out >= len(by_scenario):
-        raise ConfigError(
-            f"--held-out {held_out} leaves no training scenario: {len(by_scenario)} scenarios have rated frames"
-        )
-    held = held_out_scenarios(list(by_scenario), held_out, seed)
-    parts = {"train": [s for k, v in by_scenario.items() if k not in held for s in v]}
-    if held:
-        parts["heldout"] = [s for k, v in by_scenario.items() if k in held for s in v]
-    writers = _write_all(lambda split: writer_cls(out_dir, f"{name}-{split}", "grpo", split), parts)
+    spool = SampleSpool()  # the samples wait on disk for the held-out draw (export.spool)
+    try:
+        categories = _grpo_walk(reader, chosen_splits, stats, builder, lengths, spool)
+        if not spool.scenario_count:
+            raise ConfigError(
+                f"no frame of {spec.dataset} ({', '.join(chosen_splits)}) has rated trajectories",
+                hint="GRPO needs WOD-E2E validation frames (the reader keeps them unless rated_frames=0)",
+            )
+        if held_out >= spool.scenario_count:
+            raise ConfigError(
+                f"--held-out {held_out} leaves no training scenario: "
+                f"{spool.scenario_count} scenarios have rated frames"
+            )
+        held = held_out_scenarios(spool.scenarios(), held_out, seed)
+        parts = {"train": spool.samples(held, inside=False)}
+        if held:
+            parts["heldout"] = spool.samples(held, inside=True)
+        writers = _write_all(lambda split: writer_cls(out_dir, f"{name}-{split}", "grpo", split), parts)
+        n_scenarios = spool.scenario_count
+    finally:
+        spool.close()
     files = {split: writer.path.name for split, writer in writers.items()}
     files |= _extra_files(writer_cls, out_dir, "grpo", list(writers.values()), set(files))
-    all_samples = [s for v in parts.values() for s in v]
     summary = {
         "task": "grpo",
         "format": format,
@@ -455,9 +477,9 @@ def export_grpo(
         "dataset": spec.dataset,
         "root": str(spec.root),
         "splits": chosen_splits,
-        "samples": {split: len(v) for split, v in parts.items()},
-        "scenarios": {"train": len(by_scenario) - len(held), "heldout": len(held)},
-        "categories": dict(sorted(Counter(s.category or "uncategorised" for s in all_samples).items())),
+        "samples": {split: writer.count for split, writer in writers.items()},
+        "scenarios": {"train": n_scenarios - len(held), "heldout": len(held)},
+        "categories": dict(sorted(categories.items())),
         "frames": stats.frames,
         "images": len(builder.images.paths),
         "reader_issues": stats.reader_issues,

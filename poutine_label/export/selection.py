@@ -31,8 +31,9 @@ other scenarios, changes nothing already selected, and the same seed always give
 from __future__ import annotations
 
 import hashlib
+import heapq
 import math
-from collections.abc import Collection, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 from poutine_label.frames import Frame
@@ -121,8 +122,11 @@ def select_scenario(
     )
 
 
-def held_out_scenarios(scenarios: Collection[str], count: int, seed: int) -> set[str]:
-    """``count`` scenarios drawn by hash rank (whole scenarios, so no sequence is on both sides)."""
+def held_out_scenarios(scenarios: Iterable[str], count: int, seed: int) -> set[str]:
+    """``count`` scenarios drawn by hash rank (whole scenarios, so no sequence is on both sides).
+
+    ``scenarios`` may be a stream: only the ``count`` lowest ranks seen so far are held (``nsmallest``
+    is ``sorted(...)[:count]``, ties in input order included)."""
     if count <= 0:
         return set()
-    return set(sorted(scenarios, key=lambda s: unit_hash(seed, "held-out", s))[:count])
+    return set(heapq.nsmallest(count, scenarios, key=lambda s: unit_hash(seed, "held-out", s)))
