@@ -460,7 +460,7 @@ def export_grpo(
                 f"{spool.scenario_count} scenarios have rated frames"
             )
         held = held_out_scenarios(spool.scenarios(), held_out, seed)
-        parts = {"train": spool.samples(held, inside=False)}
+        parts: dict[str, Iterable[Sample]] = {"train": spool.samples(held, inside=False)}
         if held:
             parts["heldout"] = spool.samples(held, inside=True)
         writers = _write_all(lambda split: writer_cls(out_dir, f"{name}-{split}", "grpo", split), parts)
