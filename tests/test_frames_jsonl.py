@@ -72,3 +72,39 @@ def test_image_paths_cannot_leave_the_dataset(demo_dataset):
     reader = open_reader("frames-jsonl", demo_dataset.root)
     with pytest.raises(ValueError, match="leaves the dataset folder"):
         reader.resolve_image("../../etc/passwd")
+
+
+def test_a_shared_image_is_resolved_and_read_once_and_still_checked(demo_dataset, tmp_path, monkeypatch):
+    from poutine_label.plugins.readers import frames_jsonl
+
+    root = tmp_path / "ds"
+    shutil.copytree(demo_dataset.root, root)
+    records = [json.loads(line) for line in (root / "frames.jsonl").read_text().splitlines()]
+    shared = records[0]["views"][0]["path"]
+    for rec in records:  # every frame's front view is the first frame's
+        rec["views"][0]["path"] = shared
+    wrong = json.loads(json.dumps(records[1]))
+    wrong["views"][0]["width"] = 7  # a declared size the (remembered) header contradicts
+    lines = [json.dumps(r) for r in records]
+    lines.insert(2, json.dumps(wrong))
+    (root / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    opened: list[str] = []
+    real_open = frames_jsonl.open_image
+    monkeypatch.setattr(
+        frames_jsonl, "open_image", lambda p, **kw: opened.append(str(p)) or real_open(p, **kw)
+    )
+    items = list(open_reader("frames-jsonl", root).iter_frames())
+    frames = [i for i in items if isinstance(i, Frame)]
+    assert len(frames) == len(records)
+    assert opened.count(str((root / shared).resolve())) == 1
+    assert len({f.views[0].source.path for f in frames}) == 1
+    assert all(f.views[0].width == frames[0].views[0].width > 7 for f in frames)
+    (issue,) = [i for i in items if isinstance(i, ReaderIssue)]
+    assert issue.record == "line 3" and "the record says 7 x" in issue.reason
+    # a reader remembers a few files, not every one it met: the 8 other views of a frame push the
+    # shared one out of a memory of 2, so it is read again for every frame
+    monkeypatch.setattr(frames_jsonl, "RECENT_IMAGES", 2)
+    opened.clear()
+    again = [i for i in open_reader("frames-jsonl", root).iter_frames() if isinstance(i, Frame)]
+    assert opened.count(str((root / shared).resolve())) >= len(records)
+    assert [f.views for f in again] == [f.views for f in frames]

@@ -31,6 +31,7 @@ the file, line and reason; the other lines are read as usual.
 from __future__ import annotations
 
 import json
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Any
@@ -71,6 +72,7 @@ from poutine_label.plugins.toolkit import Partition
 
 FRAMES_FILE = "frames.jsonl"
 META_FILE = "dataset.json"
+RECENT_IMAGES = 256  # image files whose resolved path and size a reader remembers (see ``_image``)
 
 
 class _Record(BaseModel):
@@ -132,6 +134,7 @@ class FramesJsonlReader(Reader[NoOptions]):
             self.meta = json.loads(meta_path.read_text(encoding="utf-8"))
         self.dataset = str(self.meta.get("name", self.dataset_id))
         self.frames_path = self.root / FRAMES_FILE
+        self._recent_images: OrderedDict[str, tuple[FileImage, int, int]] = OrderedDict()
 
     def _records(self) -> Iterator[tuple[int, dict[str, Any] | ReaderIssue]]:
         file = str(self.frames_path)
@@ -243,11 +246,7 @@ class FramesJsonlReader(Reader[NoOptions]):
         )
 
     def _view(self, spec: ViewRecord) -> View:
-        source = self.resolve_image(spec.path)
-        # The header is read even when the record gives a size: a declared size must not let an
-        # oversized image reach the decoder, and a wrong one would mis-size the prompt.
-        with open_image(source.path, max_pixels=self.max_image_pixels) as img:
-            width, height = img.size
+        source, width, height = self._image(spec.path)
         if (spec.width is not None and spec.width != width) or (
             spec.height is not None and spec.height != height
         ):
@@ -255,6 +254,24 @@ class FramesJsonlReader(Reader[NoOptions]):
                 f"image {spec.path!r} is {width} x {height} px, the record says {spec.width} x {spec.height}"
             )
         return View(camera=spec.camera, t_s=spec.t_s, width=width, height=height, source=source)
+
+    def _image(self, ref: str) -> tuple[FileImage, int, int]:
+        """The image file of ``ref`` and its header's size. Frames share files (a view that is t = 0
+        of one frame and t = -1 s of the next), so the last few are remembered: each is resolved and
+        its header read once per pass, not once per frame that names it."""
+        found = self._recent_images.get(ref)
+        if found is not None:
+            self._recent_images.move_to_end(ref)
+            return found
+        source = self.resolve_image(ref)
+        # The header is read even when the record gives a size: a declared size must not let an
+        # oversized image reach the decoder, and a wrong one would mis-size the prompt.
+        with open_image(source.path, max_pixels=self.max_image_pixels) as img:
+            width, height = img.size
+        self._recent_images[ref] = found = (source, width, height)
+        if len(self._recent_images) > RECENT_IMAGES:
+            self._recent_images.popitem(last=False)
+        return found
 
     def resolve_image(self, ref: str) -> FileImage:
         path = (self.root / ref).resolve()
