@@ -44,6 +44,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 
 from poutine_label.errors import StoreError
+from poutine_label.store import views
 from poutine_label.store.diskio import quarantine_stamp, write_atomic
 from poutine_label.store.integrity import (
     LeftOut,
@@ -86,50 +87,39 @@ class StoreWarning(UserWarning):
     """Parts a reader left out of the views (foreign or linked parts): ``store check`` lists them."""
 
 
-_VIEW_SQL = {
-    "captions": "SELECT * FROM {src} QUALIFY row_number() OVER (PARTITION BY caption_id ORDER BY created_at, run_id) = 1",
-    "failure_log": "SELECT * FROM {src}",
-    "failures": (
-        "SELECT * FROM {src} WHERE caption_id NOT IN (SELECT caption_id FROM captions) "
-        "QUALIFY row_number() OVER (PARTITION BY caption_id ORDER BY created_at DESC, run_id DESC) = 1"
-    ),
-    "frames": (
-        "SELECT * FROM {src} QUALIFY row_number() OVER "
-        "(PARTITION BY coalesce(frame_key, source) ORDER BY created_at DESC, run_id DESC) = 1"
-    ),
-    "checks": (
-        "SELECT * FROM {src} QUALIFY rank() OVER "
-        "(PARTITION BY caption_id ORDER BY audited_at DESC, audit_id DESC) = 1"
-    ),
-    "review_log": "SELECT * FROM {src}",
-    "reviews": (
-        "SELECT * FROM {src} QUALIFY row_number() OVER "
-        "(PARTITION BY caption_id, reviewer ORDER BY reviewed_at DESC, review_id DESC) = 1"
-    ),
-}
-_SOURCE_TABLE = {
-    "captions": "captions",
-    "failure_log": "failures",
-    "failures": "failures",
-    "frames": "frames",
-    "checks": "checks",
-    "review_log": "reviews",
-    "reviews": "reviews",
-}
-# Views over views, created after the ones above.
-_DERIVED_VIEW_SQL = {
-    "flags": "SELECT * FROM checks WHERE status = 'flag'",
-    "current_captions": (
-        "SELECT * FROM captions QUALIFY row_number() OVER ("
-        "PARTITION BY coalesce(base_caption_id, caption_id) "
-        "ORDER BY caption_id IN (SELECT caption_id FROM flags), coalesce(redo, 0) DESC, "
-        "created_at DESC, run_id DESC) = 1"
-    ),
-}
+def _view_sql(src: dict[str, str]) -> dict[str, str]:
+    """Each view's SQL over its table's source (``views.latest``: one row per id without a window
+    over every row), in the order they are created."""
+    captions, failures, frames, checks, reviews = (
+        src[t] for t in ("captions", "failures", "frames", "checks", "reviews")
+    )
+    no_row_name = "* EXCLUDE (filename, file_row_number)"
+    unanswered = f"(SELECT * FROM {failures} WHERE caption_id NOT IN (SELECT caption_id FROM {captions}))"
+    return {
+        "_captions": views.latest(captions, "caption_id", "created_at, run_id", keep_row_name=True),
+        "captions": f"SELECT {no_row_name} FROM _captions",
+        "failure_log": f"SELECT {no_row_name} FROM {failures}",
+        "failures": views.latest(unanswered, "caption_id", "created_at DESC, run_id DESC"),
+        "frames": views.latest(frames, "coalesce(frame_key, source)", "created_at DESC, run_id DESC"),
+        "checks": views.latest(
+            checks,
+            "caption_id",
+            "audited_at DESC, audit_id DESC",
+            candidates=views.checks_audited_more_than_once(checks),
+            ties=True,
+        ),
+        "review_log": f"SELECT {no_row_name} FROM {reviews}",
+        "reviews": views.latest(reviews, "caption_id, reviewer", "reviewed_at DESC, review_id DESC"),
+        "flags": "SELECT * FROM checks WHERE status = 'flag'",
+        "current_captions": views.current_captions("_captions", captions, checks),
+    }
+
 
 # The views ``connect`` creates, the ones users query (``inspect sql``); the tables it registers
 # to stand for a table without parts (``_empty_*``, ``_columns_*``) are internal.
-VIEWS: tuple[str, ...] = tuple(sorted((*_VIEW_SQL, *_DERIVED_VIEW_SQL, "runs")))
+VIEWS: tuple[str, ...] = tuple(
+    sorted((*(v for v in _view_sql({t: t for t in TABLES}) if v[0] != "_"), "runs"))
+)
 
 
 def view_columns(con: duckdb.DuckDBPyConnection, view: str) -> list[str]:
@@ -178,17 +168,29 @@ def _sql_list(paths: list[Path]) -> str:
     return "[" + ", ".join("'" + str(p).replace("'", "''") + "'" for p in paths) + "]"
 
 
-def _add_missing_columns(con: duckdb.DuckDBPyConnection, view: str, sql: str, table: str) -> None:
-    """Parts written before a column existed lack it: the view gets it as typed NULLs."""
-    have = set(view_columns(con, view))
+def _with_missing_columns(con: duckdb.DuckDBPyConnection, src: str, table: str) -> str:
+    """Parts written before a column existed lack it: the source gets it as typed NULLs."""
+    have = {row[0] for row in con.execute(f"DESCRIBE SELECT * FROM {src}").fetchall()}
     missing = [name for name in SCHEMAS[table].names if name not in have]
     if not missing:
-        return
+        return src
     empty = f"_columns_{table}"
     con.register(empty, SCHEMAS[table].empty_table())
     types = {row[0]: row[1] for row in con.execute(f"DESCRIBE {empty}").fetchall()}
     extra = ", ".join(f'NULL::{types[name]} AS "{name}"' for name in missing)
-    con.execute(f"CREATE OR REPLACE VIEW {view} AS SELECT *, {extra} FROM ({sql})")
+    return f"(SELECT *, {extra} FROM {src})"
+
+
+def _empty_source(con: duckdb.DuckDBPyConnection, table: str) -> str:
+    """A table without parts: its columns, and the two that name a row in a part (none here)."""
+    name = f"_empty_{table}"
+    schema = (
+        SCHEMAS[table]
+        .append(pa.field("filename", pa.string()))
+        .append(pa.field("file_row_number", pa.int64()))
+    )
+    con.register(name, schema.empty_table())
+    return name
 
 
 def _not_a_store(root: Path) -> StoreError:
@@ -384,23 +386,17 @@ class CaptionStore:
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with the store's views."""
         con = duckdb.connect(":memory:")
-        parts: dict[str, list[Path]] = {}  # failures feeds two views: its parts are listed once
         known_runs, hidden = known_run_ids(self.root), hidden_parts(self.root)  # once for all views
-        for view, sql in _VIEW_SQL.items():
-            table = _SOURCE_TABLE[view]
-            if table not in parts:
-                parts[table] = self.good_parts(table, known_runs=known_runs, hidden=hidden)
-            files = parts[table]
-            if files:
-                src = f"read_parquet({_sql_list(files)}, union_by_name = true)"
-            else:
-                empty = f"_empty_{table}"
-                con.register(empty, SCHEMAS[table].empty_table())
-                src = empty
-            con.execute(f"CREATE VIEW {view} AS {sql.format(src=src)}")
-            if view == "captions" and files:
-                _add_missing_columns(con, view, sql.format(src=src), table)
-        for view, sql in _DERIVED_VIEW_SQL.items():
+        sources = {}
+        for table in TABLES:
+            files = self.good_parts(table, known_runs=known_runs, hidden=hidden)
+            if not files:
+                sources[table] = _empty_source(con, table)
+                continue
+            sources[table] = views.parquet_source(_sql_list(files))
+            if table == "captions":
+                sources[table] = _with_missing_columns(con, sources[table], table)
+        for view, sql in _view_sql(sources).items():
             con.execute(f"CREATE VIEW {view} AS {sql}")
         run_files = good_run_files(self.root)
         if run_files:

@@ -1,0 +1,119 @@
+"""The SQL of the store's views: one row per id out of parts that may repeat it, cheaply.
+
+Each view keeps one row (or the rows of one audit) per id: the first caption of a caption id,
+the latest status of a frame, the latest audit of a caption, the current caption of a frame.
+The plain way to say that is a window over every row (``QUALIFY row_number() OVER (PARTITION BY
+id ...) = 1``), which sorts the whole table, every column of it, for every query, even when no id
+repeats, which is nearly always the case. Here the window runs over the *candidates* only:
+
+1. ``_cand``: the hashes of the partitions that may hold more than one row (``GROUP BY
+   hash(id) HAVING count(*) > 1``, over the id column alone);
+2. ``_win``: of the candidate rows, the ones the window keeps, named by their part file and row
+   number (``filename``, ``file_row_number``: the ``read_parquet`` columns that make a row unique);
+3. the view: every row whose partition is not a candidate, plus the winners.
+
+This is exact, not a heuristic: a hash collision only sends a partition of one row down the
+window path, where it is kept as before, and any partition of two rows or more is a candidate.
+The ties of the window are broken by the file name and row number (the old window broke them
+arbitrarily), so a view gives the same rows on every query. Tests compare each view with its
+plain window definition on stores with repeated ids, re-labels and audits
+(``tests/test_store_views.py``).
+"""
+
+from __future__ import annotations
+
+ROW_NAME = ("filename", "file_row_number")  # read_parquet's names of a row; never shown in a view
+_ROW = "(filename, file_row_number)"
+
+
+def parquet_source(files_sql: str) -> str:
+    """``read_parquet`` over a SQL list of part files, with the columns that name each row."""
+    return f"read_parquet({files_sql}, union_by_name = true, filename = true, file_row_number = true)"
+
+
+def repeated(src: str, partition: str) -> str:
+    """The hashes of ``partition`` that more than one row of ``src`` shares."""
+    return f"SELECT hash({partition}) AS h FROM {src} GROUP BY 1 HAVING count(*) > 1"
+
+
+def latest(
+    src: str,
+    partition: str,
+    order: str,
+    *,
+    candidates: str | None = None,
+    ties: bool = False,
+    keep_row_name: bool = False,
+    name: str = "",
+    between: str = "",
+) -> str:
+    """The rows of ``src`` (a source with :data:`ROW_NAME` columns) the window ``row_number() OVER
+    (PARTITION BY partition ORDER BY order) = 1`` keeps (``rank()`` with ``ties``: every row tied
+    for first), with the window run over the rows of ``candidates`` (a query of hashes ``h`` of
+    ``partition``: at least every partition with two rows or more; :func:`repeated` by default).
+    ``name`` tells apart the common table expressions of a view nested in another; ``between``
+    defines more of them, after the candidates (``order`` may name them)."""
+    candidates = candidates or repeated(src, partition)
+    window = "rank" if ties else "row_number"
+    tie_break = "" if ties else ", filename, file_row_number"
+    columns = "*" if keep_row_name else "* EXCLUDE (filename, file_row_number)"
+    cand, win = f"_cand{name}", f"_win{name}"
+    return (
+        f"WITH {cand} AS MATERIALIZED ({candidates}), {between}"
+        f"{win} AS MATERIALIZED (SELECT filename, file_row_number FROM {src} "
+        f"WHERE hash({partition}) IN (SELECT h FROM {cand}) "
+        f"QUALIFY {window}() OVER (PARTITION BY {partition} ORDER BY {order}{tie_break}) = 1) "
+        f"SELECT {columns} FROM {src} WHERE hash({partition}) NOT IN (SELECT h FROM {cand}) "
+        f"OR {_ROW} IN (SELECT {_ROW} FROM {win})"
+    )
+
+
+def checks_audited_more_than_once(src: str) -> str:
+    """Captions whose checks are not all of one audit (or lack its time or id): the candidates of the
+    ``checks`` view, which keeps every row of a caption's latest audit."""
+    return (
+        f"SELECT hash(caption_id) AS h FROM {src} GROUP BY 1 "
+        "HAVING min(audit_id) IS DISTINCT FROM max(audit_id) "
+        "OR min(audited_at) IS DISTINCT FROM max(audited_at) "
+        "OR count(audit_id) < count(*) OR count(audited_at) < count(*)"
+    )
+
+
+def relabelled(captions_src: str) -> str:
+    """Frames with more than one caption: only a re-label names another caption as its first."""
+    return (
+        f"SELECT DISTINCT hash(base_caption_id) AS h FROM {captions_src} "
+        "WHERE base_caption_id IS NOT NULL AND base_caption_id <> caption_id"
+    )
+
+
+CURRENT_PARTITION = "coalesce(base_caption_id, caption_id)"
+
+
+def current_captions(captions: str, captions_src: str, checks_src: str) -> str:
+    """The current caption of each frame and configuration, over the view ``captions`` (with
+    :data:`ROW_NAME`): of a caption and its re-labels, the newest without flags, else the newest.
+    Flags are those of each candidate caption's latest audit, read for the candidates only."""
+    mine = f"(SELECT caption_id FROM {captions} WHERE hash({CURRENT_PARTITION}) IN (SELECT h FROM _cand_current))"
+    their_checks = f"(SELECT * FROM {checks_src} WHERE caption_id IN {mine})"
+    audits = latest(
+        their_checks,
+        "caption_id",
+        "audited_at DESC, audit_id DESC",
+        candidates=checks_audited_more_than_once(their_checks),
+        ties=True,
+        name="_current_checks",
+    )
+    flagged = f"_flagged_current AS MATERIALIZED (SELECT caption_id FROM ({audits}) WHERE status = 'flag'), "
+    order = (
+        "caption_id IN (SELECT caption_id FROM _flagged_current), "
+        "coalesce(redo, 0) DESC, created_at DESC, run_id DESC"
+    )
+    return latest(
+        captions,
+        CURRENT_PARTITION,
+        order,
+        candidates=relabelled(captions_src),
+        name="_current",
+        between=flagged,
+    )
