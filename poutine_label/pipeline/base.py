@@ -307,6 +307,6 @@ class RunBase(ABC):
             schema_hash=self.schema_hash,
             model=self.model,
             shard=cfg.shard,
-            done=frozenset(done),
+            done=done,
             redo=prepare_redo(store) if "flagged" in cfg.redo else {},
         )

@@ -35,7 +35,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Container, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from multiprocessing import resource_tracker
 from pathlib import Path
@@ -72,7 +72,8 @@ class FeedSpec:
     schema_hash: str
     model: dict[str, str]
     shard: Shard = field(default_factory=Shard)
-    done: frozenset[str] = frozenset()
+    # the ids a run skips: an IdSet (store/idset.py) from ``CaptionStore.done_ids``, or any set
+    done: Container[str] = frozenset()
     redo: Mapping[str, int] = field(default_factory=dict)  # flagged caption id -> next re-label number
 
 

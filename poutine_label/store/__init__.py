@@ -30,6 +30,7 @@ No import of the CLI happens here: a trainer needs only this package's base inst
 from __future__ import annotations
 
 import atexit
+import itertools
 import json
 import os
 import shutil
@@ -41,15 +42,18 @@ from typing import Any
 
 import duckdb
 import pyarrow as pa
-import pyarrow.dataset as pads
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from poutine_label.errors import StoreError
 from poutine_label.store.diskio import quarantine_stamp, write_atomic
+from poutine_label.store.idset import IdSet
 from poutine_label.store.integrity import (
     LeftOut,
     good_run_files,
     known_run_ids,
     part_listing,
+    part_rows,
     read_run_records,
     remove_temporaries,
 )
@@ -79,7 +83,7 @@ from poutine_label.store.migrations import migrate
 from poutine_label.store.tables import REASON_ENGINE, SCHEMAS
 from poutine_label.store.writer import StoreWriter
 
-__all__ = ["VIEWS", "CaptionStore", "StoreWarning", "StoreWriter", "view_columns"]
+__all__ = ["VIEWS", "CaptionStore", "IdSet", "StoreWarning", "StoreWriter", "view_columns"]
 
 
 class StoreWarning(UserWarning):
@@ -144,6 +148,10 @@ def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], b
     return to_reader(batch_size)
 
 
+# the rows of one record batch when a run reads the ids it has done (``CaptionStore.done_ids``)
+ID_BATCH_ROWS = 65_536
+# a failure that counts as done: the answer failed the policy (an engine error asked nothing)
+_FINAL_FAILURE = (pc.field("reason") != REASON_ENGINE) | pc.field("reason").is_null()
 # what a reader's DuckDB holds before it spills (flat memory at any store size); a DuckDB size
 READ_MEMORY_LIMIT = os.environ.get("POUTINE_LABEL_DUCKDB_MEMORY", "512MB")
 _SPILL_DIR: list[Path] = []
@@ -344,42 +352,49 @@ class CaptionStore:
         """Every ``runs/*.json`` record; a StoreError naming the first broken one."""
         return read_run_records(self.root)
 
-    def _read(self, table: str, columns: list[str]) -> pa.Table | None:
+    def _id_arrays(self, table: str, keep: pc.Expression | None = None) -> tuple[int, Iterator[pa.Array]]:
+        """A table's rows (from the footers its listing read) and its ``caption_id`` column, one
+        record batch at a time, part after part (a scan of many parts at once holds many batches);
+        ``keep``: a filter on the rows. Reading them raises a StoreError naming an unreadable part."""
         files = self.good_parts(table)
-        if not files:
-            return None
         try:
-            dataset = pads.dataset([str(f) for f in files], format="parquet", schema=SCHEMAS[table])
-            return dataset.to_table(columns=columns)
-        except (pa.ArrowException, OSError) as exc:
-            raise StoreError(
-                f"{self.root}/{table}: unreadable part ({' '.join(str(exc).split())})",
-                hint="run `poutine-label store check`",
-            ) from exc
+            rows = sum(part_rows(path) for path in files)
+        except (pa.ArrowException, OSError):
+            rows = 0  # the read below names the broken part
+        return rows, self._id_batches(table, files, keep)
 
-    def _column(self, table: str, column: str) -> pa.ChunkedArray | None:
-        read = self._read(table, [column])
-        return None if read is None else read.column(0)
+    def _id_batches(self, table: str, files: list[Path], keep: pc.Expression | None) -> Iterator[pa.Array]:
+        columns = ["caption_id"] if keep is None else ["caption_id", "reason"]
+        for path in files:
+            try:
+                for batch in pq.ParquetFile(path).iter_batches(batch_size=ID_BATCH_ROWS, columns=columns):
+                    yield batch.column(0) if keep is None else batch.filter(keep).column(0)
+            except (pa.ArrowException, OSError) as exc:
+                raise StoreError(
+                    f"{path}: unreadable part ({' '.join(str(exc).split())})",
+                    hint="run `poutine-label store check`",
+                ) from exc
 
-    def caption_ids(self) -> set[str]:
-        col = self._column("captions", "caption_id")
-        return set() if col is None else set(col.to_pylist())
+    def caption_ids(self) -> IdSet:
+        """The ids of every stored caption, as a compact :class:`~poutine_label.store.idset.IdSet`
+        (16 bytes an id, read in record batches: flat memory at any store size)."""
+        rows, batches = self._id_arrays("captions")
+        return IdSet.from_arrow(batches, capacity=rows)
 
-    def failure_ids(self, *, final_only: bool = True) -> set[str]:
+    def failure_ids(self, *, final_only: bool = True) -> IdSet:
         """Ids with a stored failure; ``final_only`` leaves out engine errors (nothing was answered)."""
-        table = self._read("failures", ["caption_id", "reason"])
-        if table is None:
-            return set()
-        ids, reasons = table.column(0).to_pylist(), table.column(1).to_pylist()
-        return {i for i, r in zip(ids, reasons, strict=True) if not final_only or r != REASON_ENGINE}
+        rows, batches = self._id_arrays("failures", _FINAL_FAILURE if final_only else None)
+        return IdSet.from_arrow(batches, capacity=rows)
 
-    def done_ids(self) -> set[str]:
-        """Ids a re-run skips: captions, and answers that failed the policy.
+    def done_ids(self) -> IdSet:
+        """Ids a re-run skips: captions, and answers that failed the policy (one :class:`IdSet`).
 
         A failure whose reason is an engine error (an endpoint that was down, say) is not done:
         nothing was answered, so the next run asks again.
         """
-        return self.caption_ids() | self.failure_ids()
+        caption_rows, captions = self._id_arrays("captions")
+        failure_rows, failures = self._id_arrays("failures", _FINAL_FAILURE)
+        return IdSet.from_arrow(itertools.chain(captions, failures), capacity=caption_rows + failure_rows)
 
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with the store's views."""

@@ -38,6 +38,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poutine_label.store.diskio import write_atomic
+from poutine_label.store.idset import IdSet
 from poutine_label.store.layout import STORE_ID_KEY, TABLES, TMP_SUFFIX, part_path
 from poutine_label.store.locks import release_lock, take_writer_lock
 from poutine_label.store.meta import ensure_store_id, read_meta
@@ -119,7 +120,7 @@ class StoreWriter:
         root: Path,
         run_id: str,
         *,
-        known_ids: set[str] | None = None,
+        known_ids: IdSet | set[str] | None = None,
         flush_rows: int = 256,
         flush_seconds: float = 30.0,
         store_id: str | None = None,
@@ -130,7 +131,8 @@ class StoreWriter:
         self._lock = take_writer_lock(self.root)  # compaction waits for it (locks.py)
         self.flush_rows = flush_rows
         self.flush_seconds = flush_seconds
-        self._known = known_ids if known_ids is not None else set()
+        # the caption ids already stored (an IdSet: 16 bytes an id), and those this writer adds
+        self._known = known_ids if known_ids is not None else IdSet()
         self._buffers: dict[str, list[dict[str, Any]]] = {t: [] for t in TABLES}
         self._seq = {t: self._next_seq(t) for t in TABLES}
         self._last_flush = time.monotonic()
