@@ -12,75 +12,78 @@ from typing import Any
 
 import duckdb
 
-from poutine_label.audit.flags import UNAUDITED_PARAMS, unaudited_sql
+from poutine_label.audit.flags import UNAUDITED_PARAMS
 from poutine_label.audit.rules import RULES, RULES_HASH, SEVERITY
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore, cap_memory, fetch_row
-
-CURRENT_CHECKS = "SELECT * FROM s_checks WHERE caption_id IN (SELECT caption_id FROM s_current)"
+from poutine_label.store import SOURCE_PREFIX, CaptionStore, cap_memory, fetch_row, views
 
 
-def _materialize(con: Any) -> None:
-    """Scan the parts once: the views re-read every Parquet part (and re-run their windows) per query."""
+def _read_captions(con: Any) -> bool:
+    """``s_captions``: every caption once (the ``captions`` view), with the columns the summary and
+    the choice of current captions need, read from the parts once; its ``current`` column tells
+    the current caption of each frame (``current_captions``). Whether any frame was re-labelled."""
     critical = ", ".join(f"critical_{c}" for c in CRITICAL_OBJECT_CLASSES)
     con.execute(
-        f"CREATE TEMP TABLE s_current AS SELECT caption_id, dataset, split, category, speed, command, {critical} "
-        "FROM current_captions"
+        "CREATE TEMP TABLE s_captions AS SELECT caption_id, base_caption_id, redo, created_at, run_id, "
+        f"filename, file_row_number, dataset, split, category, speed, command, {critical}, "
+        "prompt_tokens, completion_tokens, image_tokens, attempts, true AS current FROM _captions"
     )
-    con.execute(
-        "CREATE TEMP TABLE s_captions AS SELECT caption_id, redo, prompt_tokens, completion_tokens, image_tokens, "
-        "attempts FROM captions"
-    )
-    con.execute("CREATE TEMP TABLE s_checks AS SELECT caption_id, rule, status, rules_hash FROM checks")
+    relabelled = fetch_row(con, f"SELECT count(*) FROM ({views.relabelled('s_captions')})")[0] > 0
+    if relabelled:  # the current caption of each re-labelled frame: current_captions' own SQL
+        current = views.current_captions("s_captions", "s_captions", f"{SOURCE_PREFIX}checks")
+        con.execute(
+            f"UPDATE s_captions SET current = false WHERE hash({views.CURRENT_PARTITION}) IN "
+            f"({views.relabelled('s_captions')}) AND caption_id NOT IN (SELECT caption_id FROM ({current}))"
+        )
+    return relabelled
 
 
 def summarize(store: CaptionStore) -> dict[str, Any]:
-    con = cap_memory(store.connect())  # the temporary tables spill past the cap: flat memory
-    _materialize(con)
-
-    def scalar(sql: str, params: list[Any] | None = None) -> Any:
-        return fetch_row(con, sql, params)[0]
-
-    captions = int(scalar("SELECT count(*) FROM s_current"))
-    attempts = int(scalar("SELECT count(*) FROM s_captions"))
-    relabelled = int(scalar("SELECT count(*) FROM s_captions WHERE coalesce(redo, 0) > 0"))
-    failures = int(scalar("SELECT count(*) FROM failures"))
-    answered = captions + failures
-    groups = con.execute(
-        "SELECT dataset, split, coalesce(category, '') AS category, count(*) FROM s_current "
-        "GROUP BY ALL ORDER BY ALL"
-    ).fetchall()
-    reasons = con.execute("SELECT reason, count(*) FROM failures GROUP BY 1 ORDER BY 2 DESC, 1").fetchall()
-    frames = con.execute("SELECT status, count(*) FROM frames GROUP BY 1 ORDER BY 1").fetchall()
-    yes_rate: dict[str, float | None]
-    if captions:
-        row = fetch_row(
-            con,
-            "SELECT "
-            + ", ".join(f"avg(critical_{c}::INT)" for c in CRITICAL_OBJECT_CLASSES)
-            + " FROM s_current",
-        )
-        yes_rate = {c: float(v) for c, v in zip(CRITICAL_OBJECT_CLASSES, row, strict=True)}
-    else:
-        yes_rate = {c: None for c in CRITICAL_OBJECT_CLASSES}
-    speed = dict(con.execute("SELECT speed, count(*) FROM s_current GROUP BY 1").fetchall())
-    command = dict(con.execute("SELECT command, count(*) FROM s_current GROUP BY 1").fetchall())
-    tokens = fetch_row(
+    """The summary in a few grouped queries, each table's parts read once (``s_captions`` holds
+    the captions' small columns; the temporary table spills past the memory cap: flat memory)."""
+    con = cap_memory(store.connect())
+    _read_captions(con)
+    means = ", ".join(f"avg(critical_{c}::INT)" for c in CRITICAL_OBJECT_CLASSES)
+    by_group, speed, command = [], {}, {}
+    captions, yes = 0, [None] * len(CRITICAL_OBJECT_CLASSES)
+    for row in con.execute(
+        f"SELECT grouping(dataset, split, category, speed, command), dataset, split, coalesce(category, ''), "
+        f"speed, command, count(*), {means} FROM s_captions WHERE current "
+        "GROUP BY GROUPING SETS ((dataset, split, category), (speed), (command), ()) ORDER BY ALL"
+    ).fetchall():
+        grouping, dataset, split, category, speed_label, command_label, n = row[:7]
+        if grouping == 0b00011:
+            by_group.append(
+                {"dataset": dataset, "split": split, "category": category or None, "captions": int(n)}
+            )
+        elif grouping == 0b11101:
+            speed[speed_label] = int(n)
+        elif grouping == 0b11110:
+            command[command_label] = int(n)
+        elif grouping == 0b11111:
+            captions, yes = int(n), [None if v is None else float(v) for v in row[7:]]
+    attempts, relabelled, *tokens = fetch_row(
         con,
-        "SELECT coalesce(sum(prompt_tokens), 0), coalesce(sum(completion_tokens), 0), "
-        "coalesce(sum(image_tokens), 0), coalesce(avg(attempts), 0) FROM s_captions",
+        "SELECT count(*), count(*) FILTER (coalesce(redo, 0) > 0), coalesce(sum(prompt_tokens), 0), "
+        "coalesce(sum(completion_tokens), 0), coalesce(sum(image_tokens), 0), coalesce(avg(attempts), 0) "
+        "FROM s_captions",
     )
+    reasons = con.execute(
+        "SELECT grouping(reason), reason, count(*) FROM failures GROUP BY ROLLUP (reason) ORDER BY 1 DESC, 3 DESC, 2"
+    ).fetchall()
+    failures = int(reasons[0][2])  # the ROLLUP's total comes first
+    frames = con.execute("SELECT status, count(*) FROM frames GROUP BY 1 ORDER BY 1").fetchall()
+    answered = captions + failures
+    yes_rate = dict(zip(CRITICAL_OBJECT_CLASSES, yes, strict=True))
     return {
         "store": str(store.root),
         "captions": captions,
-        "caption_attempts": attempts,
-        "relabelled": relabelled,
+        "caption_attempts": int(attempts),
+        "relabelled": int(relabelled),
         "failures": failures,
         "failure_rate": (failures / answered) if answered else None,
-        "by_group": [
-            {"dataset": d, "split": s, "category": c or None, "captions": int(n)} for d, s, c, n in groups
-        ],
-        "failure_reasons": {r: int(n) for r, n in reasons},
+        "by_group": by_group,
+        "failure_reasons": {r: int(n) for _, r, n in reasons[1:]},
         "frames": {s: int(n) for s, n in frames},
         "yes_rate": yes_rate,
         "speed": {label: int(speed.get(label, 0)) for label in SPEED_LABELS},
@@ -95,19 +98,37 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
     }
 
 
+# a check's rule as one bit: a caption's latest audit is complete when its bits under the current
+# rules' hash are all set (``audit.flags.unaudited_sql`` counts its distinct rules: the same for
+# the rules a hash names, and a hash aggregate instead of a distinct one)
+_RULE_BIT = (
+    "CASE rule " + " ".join(f"WHEN '{rule}' THEN {1 << i}" for i, rule in enumerate(RULES)) + " ELSE 0 END"
+)
+
+
 def audit_summary(store: CaptionStore, con: duckdb.DuckDBPyConnection, captions: int) -> dict[str, Any]:
-    """Flag rates per rule and the share of current captions with at least one flag."""
-    audited = int(fetch_row(con, f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS})")[0])
-    flagged = int(
-        fetch_row(con, f"SELECT count(DISTINCT caption_id) FROM ({CURRENT_CHECKS}) WHERE status = 'flag'")[0]
-    )
-    stale = int(fetch_row(con, unaudited_sql("count(*)", "s_captions", "s_checks"), UNAUDITED_PARAMS)[0])
-    counts = {
-        (rule, status): int(n)
-        for rule, status, n in con.execute(
-            f"SELECT rule, status, count(*) FROM ({CURRENT_CHECKS}) GROUP BY 1, 2"
-        ).fetchall()
-    }
+    """Flag rates per rule and the share of current captions with at least one flag: one pass over
+    the checks of the stored captions (``s_captions``), grouped by caption and by rule."""
+    rules_hash = UNAUDITED_PARAMS[0]
+    rows = con.execute(
+        "WITH c AS (SELECT k.caption_id, k.rule, k.status, k.rules_hash, s.current FROM checks k "
+        "JOIN s_captions s USING (caption_id)), "
+        "g AS (SELECT grouping(caption_id) AS by_rule, rule, status, bool_or(current) AS cur, "
+        f"bool_or(status = 'flag') AS flagged, bit_or({_RULE_BIT}) FILTER (rules_hash = ?) AS rules, "
+        "count(*) FILTER (current) AS n FROM c GROUP BY GROUPING SETS ((caption_id), (rule, status))) "
+        "SELECT by_rule, rule, status, sum(n), count(*) FILTER (cur), count(*) FILTER (cur AND flagged), "
+        "count(*) FILTER (rules = ?) FROM g GROUP BY ALL",
+        [rules_hash, (1 << len(RULES)) - 1],
+    ).fetchall()
+    audited = flagged = complete = 0
+    counts: dict[tuple[str, str], int] = {}
+    for by_rule, rule, status, n, cur, cur_flagged, full in rows:
+        if by_rule:  # grouping(caption_id) = 1: the (rule, status) set
+            counts[(rule, status)] = int(n)
+        else:
+            audited, flagged, complete = int(cur), int(cur_flagged), int(full)
+    attempts = int(fetch_row(con, "SELECT count(*) FROM s_captions")[0])
+    stale = attempts - complete  # captions whose latest audit is missing, under other rules or incomplete
     rules = {}
     for rule in RULES:
         flags, passes = counts.get((rule, "flag"), 0), counts.get((rule, "pass"), 0)

@@ -53,6 +53,7 @@ from poutine_label.store.integrity import (
     LeftOut,
     good_run_files,
     known_run_ids,
+    part_layout,
     part_listing,
     part_rows,
     read_run_records,
@@ -91,6 +92,10 @@ class StoreWarning(UserWarning):
     """Parts a reader left out of the views (foreign or linked parts): ``store check`` lists them."""
 
 
+# ``connect``'s view of a table's every row, with the columns that name each (``views.ROW_NAME``)
+SOURCE_PREFIX = "_rows_"
+
+
 def _view_sql(src: dict[str, str]) -> dict[str, str]:
     """Each view's SQL over its table's source (``views.latest``: one row per id without a window
     over every row), in the order they are created."""
@@ -98,12 +103,17 @@ def _view_sql(src: dict[str, str]) -> dict[str, str]:
         src[t] for t in ("captions", "failures", "frames", "checks", "reviews")
     )
     no_row_name = "* EXCLUDE (filename, file_row_number)"
-    unanswered = f"(SELECT * FROM {failures} WHERE caption_id NOT IN (SELECT caption_id FROM {captions}))"
+    # a failure whose caption was stored later is answered: the filter is on the partition, so it
+    # may follow the dedupe; the captions it reads are only those with a failure (a small hash table)
+    answered = f"SELECT caption_id FROM {captions} WHERE caption_id IN (SELECT caption_id FROM {failures})"
     return {
         "_captions": views.latest(captions, "caption_id", "created_at, run_id", keep_row_name=True),
         "captions": f"SELECT {no_row_name} FROM _captions",
         "failure_log": f"SELECT {no_row_name} FROM {failures}",
-        "failures": views.latest(unanswered, "caption_id", "created_at DESC, run_id DESC"),
+        "failures": (
+            f"SELECT * FROM ({views.latest(failures, 'caption_id', 'created_at DESC, run_id DESC')}) "
+            f"WHERE caption_id NOT IN ({answered})"
+        ),
         "frames": views.latest(frames, "coalesce(frame_key, source)", "created_at DESC, run_id DESC"),
         "checks": views.latest(
             checks,
@@ -174,6 +184,20 @@ def fetch_row(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any] | None
 
 def _sql_list(paths: list[Path]) -> str:
     return "[" + ", ".join("'" + str(p).replace("'", "''") + "'" for p in paths) + "]"
+
+
+def _parts_source(files: list[Path]) -> str:
+    """The rows of ``files`` with the columns that name each row (``views.ROW_NAME``): one scan per
+    column layout, so a scan binds on its first file's footer (``union_by_name`` reads every footer
+    at each reference, and a view names its table's parts several times), ``UNION ALL BY NAME``
+    over the layouts when old and new parts differ (a column a part lacks is NULL there)."""
+    groups: dict[tuple[tuple[str, str], ...], list[Path]] = {}
+    for path in files:
+        groups.setdefault(part_layout(path), []).append(path)
+    scans = [views.parquet_source(_sql_list(paths)) for paths in groups.values()]
+    if len(scans) == 1:
+        return scans[0]
+    return "(" + " UNION ALL BY NAME ".join(f"SELECT * FROM {scan}" for scan in scans) + ")"
 
 
 def _with_missing_columns(con: duckdb.DuckDBPyConnection, src: str, table: str) -> str:
@@ -401,16 +425,19 @@ class CaptionStore:
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with the store's views."""
         con = duckdb.connect(":memory:")
+        con.execute("SET parquet_metadata_cache = true")  # the views read each footer once, not per scan
         known_runs, hidden = known_run_ids(self.root), hidden_parts(self.root)  # once for all views
         sources = {}
         for table in TABLES:
             files = self.good_parts(table, known_runs=known_runs, hidden=hidden)
             if not files:
-                sources[table] = _empty_source(con, table)
-                continue
-            sources[table] = views.parquet_source(_sql_list(files))
-            if table == "captions":
-                sources[table] = _with_missing_columns(con, sources[table], table)
+                source = _empty_source(con, table)
+            else:
+                source = _parts_source(files)
+                if table == "captions":
+                    source = _with_missing_columns(con, source, table)
+            con.execute(f"CREATE VIEW {SOURCE_PREFIX}{table} AS SELECT * FROM {source}")
+            sources[table] = f"{SOURCE_PREFIX}{table}"
         for view, sql in _view_sql(sources).items():
             con.execute(f"CREATE VIEW {view} AS {sql}")
         run_files = good_run_files(self.root)

@@ -63,6 +63,7 @@ _verdicts: dict[tuple[str, int, int, str], str | None] = {}
 _rows: dict[tuple[str, int, int], int] = {}  # a good footer's row count, keyed like _verdicts
 _stamps: dict[tuple[str, int, int], str | None] = {}  # a good footer's store id
 _run_ids: dict[tuple[str, int, int], frozenset[str]] = {}  # an unstamped part's run ids
+_layouts: dict[tuple[str, int, int], tuple[tuple[str, str], ...]] = {}  # a good footer's (column, type)s
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,7 @@ def _judge(path: Path, stat_key: tuple[str, int, int], expected: pa.Schema) -> s
     if problem is not None:
         return f"schema:{problem}"
     _rows[stat_key] = rows
+    _layouts[stat_key] = _layout(schema)
     _stamps[stat_key] = stamp.decode("utf-8", "replace") if stamp is not None else None
     if run_ids is not None:
         _run_ids[stat_key] = run_ids
@@ -207,6 +209,18 @@ def part_rows(path: Path) -> int:
     st = path.stat()
     rows = _rows.get((str(path), st.st_size, st.st_mtime_ns))
     return pq.read_metadata(path).num_rows if rows is None else rows
+
+
+def _layout(schema: pa.Schema) -> tuple[tuple[str, str], ...]:
+    return tuple((field.name, str(field.type)) for field in schema)
+
+
+def part_layout(path: Path) -> tuple[tuple[str, str], ...]:
+    """A part's columns and their types, in order (from the footer read to validate it, when
+    unchanged since): parts of one layout are read by one scan that binds on its first file."""
+    key = _stat_key(path)
+    layout = _layouts.get(key)
+    return _layout(pq.read_schema(path)) if layout is None else layout
 
 
 def data_problem(path: Path, table: str) -> BadPart | None:

@@ -8,13 +8,13 @@ repeats, which is nearly always the case. Here the window runs over the *candida
 
 1. ``_cand``: the hashes of the partitions that may hold more than one row (``GROUP BY
    hash(id) HAVING count(*) > 1``, over the id column alone);
-2. ``_win``: of the candidate rows, the ones the window keeps, named by their part file and row
-   number (``filename``, ``file_row_number``: the ``read_parquet`` columns that make a row unique);
-3. the view: every row whose partition is not a candidate, plus the winners.
+2. the view: every row whose partition is not a candidate, and (``UNION ALL``) the candidate rows
+   the window keeps.
 
 This is exact, not a heuristic: a hash collision only sends a partition of one row down the
 window path, where it is kept as before, and any partition of two rows or more is a candidate.
-The ties of the window are broken by the file name and row number (the old window broke them
+The ties of the window are broken by the part file and row number (``filename``,
+``file_row_number``: the ``read_parquet`` columns that make a row unique; the old window broke them
 arbitrarily), so a view gives the same rows on every query. Tests compare each view with its
 plain window definition on stores with repeated ids, re-labels and audits
 (``tests/test_store_views.py``).
@@ -23,12 +23,12 @@ plain window definition on stores with repeated ids, re-labels and audits
 from __future__ import annotations
 
 ROW_NAME = ("filename", "file_row_number")  # read_parquet's names of a row; never shown in a view
-_ROW = "(filename, file_row_number)"
 
 
 def parquet_source(files_sql: str) -> str:
-    """``read_parquet`` over a SQL list of part files, with the columns that name each row."""
-    return f"read_parquet({files_sql}, union_by_name = true, filename = true, file_row_number = true)"
+    """``read_parquet`` over a SQL list of part files of one column layout, with the columns that
+    name each row."""
+    return f"read_parquet({files_sql}, filename = true, file_row_number = true)"
 
 
 def repeated(src: str, partition: str) -> str:
@@ -57,14 +57,15 @@ def latest(
     window = "rank" if ties else "row_number"
     tie_break = "" if ties else ", filename, file_row_number"
     columns = "*" if keep_row_name else "* EXCLUDE (filename, file_row_number)"
-    cand, win = f"_cand{name}", f"_win{name}"
+    cand = f"_cand{name}"
+    ctes = ", ".join(
+        [f"{cand} AS MATERIALIZED ({candidates})", *([between.strip().rstrip(",")] if between else [])]
+    )
     return (
-        f"WITH {cand} AS MATERIALIZED ({candidates}), {between}"
-        f"{win} AS MATERIALIZED (SELECT filename, file_row_number FROM {src} "
-        f"WHERE hash({partition}) IN (SELECT h FROM {cand}) "
-        f"QUALIFY {window}() OVER (PARTITION BY {partition} ORDER BY {order}{tie_break}) = 1) "
-        f"SELECT {columns} FROM {src} WHERE hash({partition}) NOT IN (SELECT h FROM {cand}) "
-        f"OR {_ROW} IN (SELECT {_ROW} FROM {win})"
+        f"WITH {ctes} "
+        f"SELECT {columns} FROM {src} WHERE hash({partition}) NOT IN (SELECT h FROM {cand}) UNION ALL "
+        f"SELECT {columns} FROM (SELECT * FROM {src} WHERE hash({partition}) IN (SELECT h FROM {cand}) "
+        f"QUALIFY {window}() OVER (PARTITION BY {partition} ORDER BY {order}{tie_break}) = 1)"
     )
 
 
