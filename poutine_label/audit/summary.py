@@ -45,7 +45,8 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
     _read_captions(con)
     means = ", ".join(f"avg(critical_{c}::INT)" for c in CRITICAL_OBJECT_CLASSES)
     by_group, speed, command = [], {}, {}
-    captions, yes = 0, [None] * len(CRITICAL_OBJECT_CLASSES)
+    captions = 0
+    yes: list[float | None] = [None for _ in CRITICAL_OBJECT_CLASSES]
     for row in con.execute(
         f"SELECT grouping(dataset, split, category, speed, command), dataset, split, coalesce(category, ''), "
         f"speed, command, count(*), {means} FROM s_captions WHERE current "
