@@ -256,27 +256,33 @@ class FlagQuery:
         return " AND ".join(clauses), params
 
 
-def flag_counts(store: CaptionStore, query: FlagQuery) -> dict[str, int]:
-    """Flags per rule (one grouped query)."""
+def flag_counts(store: CaptionStore, query: FlagQuery, con: Any = None) -> dict[str, int]:
+    """Flags per rule (one grouped query; ``con``: a connection of ``store`` to reuse)."""
     where, params = query.where()
-    rows = cap_memory(store.connect()).execute(
+    rows = (con or cap_memory(store.connect())).execute(
         f"SELECT f.rule, count(*) FROM flags f WHERE {where} GROUP BY 1 ORDER BY 1", params
     )
     return {rule: int(n) for rule, n in rows.fetchall()}
 
 
 def iter_flags(
-    store: CaptionStore, query: FlagQuery, *, limit: int | None, offset: int = 0
+    store: CaptionStore, query: FlagQuery, *, limit: int | None, offset: int = 0, con: Any = None
 ) -> Iterator[dict[str, Any]]:
-    """The flags, by rule, frame and caption, from ``offset`` on, at most ``limit`` (None: all)."""
+    """The flags, by rule, frame and caption, from ``offset`` on, at most ``limit`` (None: all).
+
+    The page is chosen from the flags alone (DuckDB's top-N), then joined with its captions."""
     where, params = query.where()
     page, page_params = _page(limit, offset)
+    order = "rule, frame_key, caption_id"
     sql = (
-        "SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, c.speed, c.command, f.audit_id "
-        f"FROM flags f JOIN captions c USING (caption_id) WHERE {where} "
-        "ORDER BY f.rule, f.frame_key, f.caption_id" + page
+        "WITH page AS (SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, f.audit_id "
+        f"FROM flags f WHERE {where} ORDER BY {order}{page}) "
+        "SELECT p.rule, p.severity, p.frame_key, p.caption_id, p.detail, c.speed, c.command, p.audit_id "
+        "FROM page p JOIN (SELECT caption_id, speed, command FROM captions "
+        "WHERE caption_id IN (SELECT caption_id FROM page)) c USING (caption_id) "
+        f"ORDER BY {', '.join('p.' + c for c in order.split(', '))}"
     )
-    for rows in _batches(cap_memory(store.connect()), sql, [*params, *page_params]):
+    for rows in _batches(con or cap_memory(store.connect()), sql, [*params, *page_params]):
         yield from rows
 
 

@@ -12,7 +12,6 @@ from typing import Any
 
 import duckdb
 
-from poutine_label.audit.flags import UNAUDITED_PARAMS
 from poutine_label.audit.rules import RULES, RULES_HASH, SEVERITY
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
 from poutine_label.store import SOURCE_PREFIX, CaptionStore, cap_memory, fetch_row, views
@@ -30,7 +29,7 @@ def _read_captions(con: Any) -> bool:
     )
     relabelled = fetch_row(con, f"SELECT count(*) FROM ({views.relabelled('s_captions')})")[0] > 0
     if relabelled:  # the current caption of each re-labelled frame: current_captions' own SQL
-        current = views.current_captions("s_captions", "s_captions", f"{SOURCE_PREFIX}checks")
+        current = views.current_captions("s_captions", f"{SOURCE_PREFIX}checks")
         con.execute(
             f"UPDATE s_captions SET current = false WHERE hash({views.CURRENT_PARTITION}) IN "
             f"({views.relabelled('s_captions')}) AND caption_id NOT IN (SELECT caption_id FROM ({current}))"
@@ -110,7 +109,7 @@ _RULE_BIT = (
 def audit_summary(store: CaptionStore, con: duckdb.DuckDBPyConnection, captions: int) -> dict[str, Any]:
     """Flag rates per rule and the share of current captions with at least one flag: one pass over
     the checks of the stored captions (``s_captions``), grouped by caption and by rule."""
-    rules_hash = UNAUDITED_PARAMS[0]
+    rules_hash = RULES_HASH
     rows = con.execute(
         "WITH c AS (SELECT k.caption_id, k.rule, k.status, k.rules_hash, s.current FROM checks k "
         "JOIN s_captions s USING (caption_id)), "

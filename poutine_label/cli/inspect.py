@@ -42,7 +42,7 @@ from poutine_label.cli.output import (
     table,
 )
 from poutine_label.review.quality import OVERALL, quality_of_store
-from poutine_label.store import CaptionStore
+from poutine_label.store import CaptionStore, cap_memory
 
 app = typer.Typer(help="Audit the captions of a store.", no_args_is_help=True)
 
@@ -304,12 +304,13 @@ def flags(
     if severity is not None and severity not in ("error", "warning"):
         raise typer.BadParameter("must be error or warning", param_hint="--severity")
     opened, query = CaptionStore.open(store), FlagQuery(rule, severity, all_attempts)
-    counts = flag_counts(opened, query)
+    con = cap_memory(opened.connect())  # one connection: its footers are read once
+    counts = flag_counts(opened, query, con)
     if fmt is not ListFormat.table:
-        rows = iter_flags(opened, query, limit=limit, offset=offset)
+        rows = iter_flags(opened, query, limit=limit, offset=offset, con=con)
         _emit_rows(fmt, {"counts": counts, "total": sum(counts.values())}, "flags", rows)
         return
-    page = list(iter_flags(opened, query, limit=limit or PAGE_ROWS, offset=offset))
+    page = list(iter_flags(opened, query, limit=limit or PAGE_ROWS, offset=offset, con=con))
     out = stdout()
     out.print(table("flags per rule", ["rule", "flags"], counts.items()))
     out.print(

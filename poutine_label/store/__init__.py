@@ -107,7 +107,7 @@ def _view_sql(src: dict[str, str]) -> dict[str, str]:
     # may follow the dedupe; the captions it reads are only those with a failure (a small hash table)
     answered = f"SELECT caption_id FROM {captions} WHERE caption_id IN (SELECT caption_id FROM {failures})"
     return {
-        "_captions": views.latest(captions, "caption_id", "created_at, run_id", keep_row_name=True),
+        "_captions": views.first_captions(captions),
         "captions": f"SELECT {no_row_name} FROM _captions",
         "failure_log": f"SELECT {no_row_name} FROM {failures}",
         "failures": (
@@ -125,7 +125,7 @@ def _view_sql(src: dict[str, str]) -> dict[str, str]:
         "review_log": f"SELECT {no_row_name} FROM {reviews}",
         "reviews": views.latest(reviews, "caption_id, reviewer", "reviewed_at DESC, review_id DESC"),
         "flags": "SELECT * FROM checks WHERE status = 'flag'",
-        "current_captions": views.current_captions("_captions", captions, checks),
+        "current_captions": views.current_captions(captions, checks),
     }
 
 
@@ -150,8 +150,14 @@ def arrow_batches(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any], b
 
 # the rows of one record batch when a run reads the ids it has done (``CaptionStore.done_ids``)
 ID_BATCH_ROWS = 65_536
+
+
 # a failure that counts as done: the answer failed the policy (an engine error asked nothing)
-_FINAL_FAILURE = (pc.field("reason") != REASON_ENGINE) | pc.field("reason").is_null()
+def _final_failure() -> pc.Expression:
+    # built when a run reads its done ids: pyarrow imports pandas to build it (0.3 s of start-up)
+    return (pc.field("reason") != REASON_ENGINE) | pc.field("reason").is_null()
+
+
 # what a reader's DuckDB holds before it spills (flat memory at any store size); a DuckDB size
 READ_MEMORY_LIMIT = os.environ.get("POUTINE_LABEL_DUCKDB_MEMORY", "512MB")
 _SPILL_DIR: list[Path] = []
@@ -409,7 +415,7 @@ class CaptionStore:
 
     def failure_ids(self, *, final_only: bool = True) -> IdSet:
         """Ids with a stored failure; ``final_only`` leaves out engine errors (nothing was answered)."""
-        rows, batches = self._id_arrays("failures", _FINAL_FAILURE if final_only else None)
+        rows, batches = self._id_arrays("failures", _final_failure() if final_only else None)
         return IdSet.from_arrow(batches, capacity=rows)
 
     def done_ids(self) -> IdSet:
@@ -419,7 +425,7 @@ class CaptionStore:
         nothing was answered, so the next run asks again.
         """
         caption_rows, captions = self._id_arrays("captions")
-        failure_rows, failures = self._id_arrays("failures", _FINAL_FAILURE)
+        failure_rows, failures = self._id_arrays("failures", _final_failure())
         return IdSet.from_arrow(itertools.chain(captions, failures), capacity=caption_rows + failure_rows)
 
     def connect(self) -> duckdb.DuckDBPyConnection:

@@ -45,28 +45,42 @@ def latest(
     ties: bool = False,
     keep_row_name: bool = False,
     name: str = "",
+    before: tuple[str, ...] = (),
     between: str = "",
 ) -> str:
     """The rows of ``src`` (a source with :data:`ROW_NAME` columns) the window ``row_number() OVER
     (PARTITION BY partition ORDER BY order) = 1`` keeps (``rank()`` with ``ties``: every row tied
     for first), with the window run over the rows of ``candidates`` (a query of hashes ``h`` of
     ``partition``: at least every partition with two rows or more; :func:`repeated` by default).
-    ``name`` tells apart the common table expressions of a view nested in another; ``between``
-    defines more of them, after the candidates (``order`` may name them)."""
+    ``name`` tells apart the common table expressions of a view nested in another; ``before`` and
+    ``between`` define more of them, before and after the candidates (``order`` may name them)."""
+    ctes, body = _latest(src, partition, order, candidates, ties, keep_row_name, name)
+    return f"WITH {', '.join([*before, *ctes, *([between.strip().rstrip(',')] if between else [])])} {body}"
+
+
+def _latest(
+    src: str, partition: str, order: str, candidates: str | None, ties: bool, keep_row_name: bool, name: str
+) -> tuple[list[str], str]:
+    """:func:`latest` as its common table expressions and the query over them."""
     candidates = candidates or repeated(src, partition)
     window = "rank" if ties else "row_number"
     tie_break = "" if ties else ", filename, file_row_number"
     columns = "*" if keep_row_name else "* EXCLUDE (filename, file_row_number)"
     cand = f"_cand{name}"
-    ctes = ", ".join(
-        [f"{cand} AS MATERIALIZED ({candidates})", *([between.strip().rstrip(",")] if between else [])]
-    )
-    return (
-        f"WITH {ctes} "
+    body = (
         f"SELECT {columns} FROM {src} WHERE hash({partition}) NOT IN (SELECT h FROM {cand}) UNION ALL "
         f"SELECT {columns} FROM (SELECT * FROM {src} WHERE hash({partition}) IN (SELECT h FROM {cand}) "
         f"QUALIFY {window}() OVER (PARTITION BY {partition} ORDER BY {order}{tie_break}) = 1)"
     )
+    return [f"{cand} AS MATERIALIZED ({candidates})"], body
+
+
+CAPTIONS_PARTITION, CAPTIONS_ORDER = "caption_id", "created_at, run_id"  # the first row of a caption id
+
+
+def first_captions(captions_src: str) -> str:
+    """The ``captions`` view (with :data:`ROW_NAME`): the first row of each caption id."""
+    return latest(captions_src, CAPTIONS_PARTITION, CAPTIONS_ORDER, keep_row_name=True)
 
 
 def checks_audited_more_than_once(src: str) -> str:
@@ -91,10 +105,14 @@ def relabelled(captions_src: str) -> str:
 CURRENT_PARTITION = "coalesce(base_caption_id, caption_id)"
 
 
-def current_captions(captions: str, captions_src: str, checks_src: str) -> str:
-    """The current caption of each frame and configuration, over the view ``captions`` (with
-    :data:`ROW_NAME`): of a caption and its re-labels, the newest without flags, else the newest.
-    Flags are those of each candidate caption's latest audit, read for the candidates only."""
+def current_captions(captions_src: str, checks_src: str) -> str:
+    """The current caption of each frame and configuration: of a caption and its re-labels, the
+    newest without flags, else the newest, over the first row of each caption id of
+    ``captions_src`` (:func:`first_captions`, one query: its candidates are found once). Flags are
+    those of each candidate caption's latest audit, read for the candidates only."""
+    ctes, body = _latest(captions_src, CAPTIONS_PARTITION, CAPTIONS_ORDER, None, False, True, "_first")
+    captions = "_first_captions"
+    before = (*ctes, f"{captions} AS NOT MATERIALIZED ({body})")
     mine = f"(SELECT caption_id FROM {captions} WHERE hash({CURRENT_PARTITION}) IN (SELECT h FROM _cand_current))"
     their_checks = f"(SELECT * FROM {checks_src} WHERE caption_id IN {mine})"
     audits = latest(
@@ -105,7 +123,7 @@ def current_captions(captions: str, captions_src: str, checks_src: str) -> str:
         ties=True,
         name="_current_checks",
     )
-    flagged = f"_flagged_current AS MATERIALIZED (SELECT caption_id FROM ({audits}) WHERE status = 'flag'), "
+    flagged = f"_flagged_current AS MATERIALIZED (SELECT caption_id FROM ({audits}) WHERE status = 'flag')"
     order = (
         "caption_id IN (SELECT caption_id FROM _flagged_current), "
         "coalesce(redo, 0) DESC, created_at DESC, run_id DESC"
@@ -116,5 +134,6 @@ def current_captions(captions: str, captions_src: str, checks_src: str) -> str:
         order,
         candidates=relabelled(captions_src),
         name="_current",
+        before=before,
         between=flagged,
     )
