@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -220,7 +221,12 @@ def commands(out: Path, n: int, store: Path, audit: bool) -> dict[str, list[str]
 
 
 def bench_size(
-    out: Path, n: int, audit: bool, first: dict[str, tuple[float, float]] | None, first_n: int
+    out: Path,
+    n: int,
+    audit: bool,
+    first: dict[str, tuple[float, float]] | None,
+    first_n: int,
+    skip: Collection[str] = (),
 ) -> dict[str, tuple[float, float]]:
     """Measure every command on the store of ``n`` captions, printing each figure as it comes
     (with its ratio to the figures of ``first_n`` captions, when given)."""
@@ -232,17 +238,20 @@ def bench_size(
     shutil.rmtree(out / f"export-{label(n)}", ignore_errors=True)
     figures = {}
     for figure, argv in commands(out, n, store, audit).items():
+        if figure in skip:
+            continue
         wall, rss = figures[figure] = measure(argv)
         ratio = {}
-        if first is not None:
+        if first is not None and figure in first:
             ratio = {
                 "ratio_to": first_n,
                 "wall_ratio": round(wall / first[figure][0], 3),
                 "rss_ratio": round(rss / first[figure][1], 3),
             }
         emit(figure, wall, "s", captions=n, peak_rss_mib=round(rss, 1), **ratio)
-    summary, group_by = figures["inspect_summary"][0], figures["baseline_duckdb_group_by"][0]
-    emit("inspect_summary_vs_group_by", summary / group_by, "x", captions=n)
+    if "inspect_summary" in figures and "baseline_duckdb_group_by" in figures:
+        summary, group_by = figures["inspect_summary"][0], figures["baseline_duckdb_group_by"][0]
+        emit("inspect_summary_vs_group_by", summary / group_by, "x", captions=n)
     return figures
 
 
@@ -264,6 +273,13 @@ def main() -> None:
         "--sizes", type=int, nargs="+", default=[240_000, 2_400_000], help="captions per store"
     )
     parser.add_argument("--no-audit", action="store_true", help="skip inspect audit --all (2.7 ms a caption)")
+    parser.add_argument(
+        "--skip",
+        nargs="+",
+        default=[],
+        metavar="FIGURE",
+        help="figures not to measure (export_sft, inspect_flags, ...)",
+    )
     parser.add_argument("--build", type=int, help=argparse.SUPPRESS)  # build one size, measure nothing
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -272,9 +288,9 @@ def main() -> None:
         return
     bench_startup()
     sizes = sorted(args.sizes)
-    first = bench_size(args.out, sizes[0], not args.no_audit, None, sizes[0])
+    first = bench_size(args.out, sizes[0], not args.no_audit, None, sizes[0], args.skip)
     for n in sizes[1:]:
-        bench_size(args.out, n, not args.no_audit, first, sizes[0])
+        bench_size(args.out, n, not args.no_audit, first, sizes[0], args.skip)
 
 
 if __name__ == "__main__":

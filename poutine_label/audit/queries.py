@@ -21,6 +21,7 @@ from poutine_label.errors import ConfigError
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
 from poutine_label.store import CaptionStore, arrow_batches, cap_memory, fetch_row
 
+GALLERIES = ("mixed", "flagged", "sample")  # the frames inspect report shows (audit/report.py)
 PAGE_ROWS = 50  # what a person reads at once: inspect flags and sample show one page by default
 BATCH_ROWS = 1024
 

@@ -28,7 +28,7 @@ import jinja2
 from poutine_label import __version__
 from poutine_label.audit.figures import bar_chart, birds_eye, future_overlay, highlight
 from poutine_label.audit.images import ReportImages
-from poutine_label.audit.queries import Filters, sample_captions
+from poutine_label.audit.queries import GALLERIES, Filters, sample_captions
 from poutine_label.audit.rules import RULES, RULES_HASH, THRESHOLDS
 from poutine_label.audit.summary import summarize
 from poutine_label.errors import ConfigError
@@ -40,7 +40,6 @@ REPORT_FILE = "index.html"
 CSP = (
     "default-src 'none'; img-src data: 'self'; style-src 'unsafe-inline'; base-uri 'none'; form-action 'none'"
 )
-GALLERIES = ("mixed", "flagged", "sample")
 
 
 @dataclass(frozen=True)

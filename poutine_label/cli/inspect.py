@@ -16,8 +16,8 @@ from typing import Annotated, Any
 
 import typer
 
-from poutine_label.audit.flags import audit_store
 from poutine_label.audit.queries import (
+    GALLERIES,
     PAGE_ROWS,
     Filters,
     FlagQuery,
@@ -27,7 +27,6 @@ from poutine_label.audit.queries import (
     iter_samples,
     show_frame,
 )
-from poutine_label.audit.report import GALLERIES, ReportOptions, build_report
 from poutine_label.audit.rules import RULES
 from poutine_label.audit.sql import run_query
 from poutine_label.audit.summary import summarize
@@ -41,7 +40,6 @@ from poutine_label.cli.output import (
     stdout,
     table,
 )
-from poutine_label.review.quality import OVERALL, quality_of_store
 from poutine_label.store import CaptionStore, cap_memory
 
 app = typer.Typer(help="Audit the captions of a store.", no_args_is_help=True)
@@ -158,6 +156,7 @@ def audit(
     ] = None,
 ) -> None:
     """Audit the captions not audited under the current rules (a run audits what it writes)."""
+    from poutine_label.audit.flags import audit_store  # the audit's rules and pool: for this command only
     from poutine_label.audit.pool import default_workers
 
     n = workers or default_workers()
@@ -410,6 +409,8 @@ def report(
     """Write a self-contained HTML report: charts and a gallery with projected futures and flags."""
     if rule is not None and rule not in RULES:
         raise typer.BadParameter(f"unknown rule {rule!r}; one of {', '.join(RULES)}", param_hint="--rule")
+    from poutine_label.audit.report import ReportOptions, build_report  # jinja2, figures: this command only
+
     options = ReportOptions(gallery=gallery, limit=limit, seed=seed, rule=rule, root=root, dataset=dataset)
     result = build_report(CaptionStore.open(store), out, options)
     for reason, count in result["missing_reasons"].items():
@@ -431,6 +432,8 @@ def _interval(p: dict[str, Any]) -> str:
 def quality_command(store: StoreOpt, fmt: FormatOpt = OutputFormat.table) -> None:
     """Measured caption quality from the reviews: accuracy per part with Wilson 95% intervals, per
     dataset and overall; precision and recall per class; audit rule precision; Cohen's kappa."""
+    from poutine_label.review.quality import OVERALL, quality_of_store
+
     data = quality_of_store(CaptionStore.open(store))
     if not data["verdicts"]:
         stderr().print("no reviews in the store yet: run `poutine-label review --store DIR`", markup=False)
