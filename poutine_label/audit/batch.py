@@ -29,6 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from poutine_label.audit.rules import (
+    AUDIT_COLUMNS,
     MIN_SEGMENT_M,
     RULES_HASH,
     RULES_VERSION,
@@ -36,11 +37,7 @@ from poutine_label.audit.rules import (
     STOPPED_PATH_M,
     Check,
     Motion,
-    check_classes,
-    check_command,
-    check_length,
-    check_other,
-    check_speed,
+    checks_given,
     measure,
 )
 from poutine_label.store.tables import SCHEMAS
@@ -151,18 +148,7 @@ def _heading_end(seg: np.ndarray, moving: np.ndarray, n_moving: np.ndarray, path
 
 
 # the columns the rules read besides the trajectories (rules.audit_caption's row)
-ROW_COLUMNS = (
-    "caption_id",
-    "frame_key",
-    "dataset",
-    "split",
-    "speed_mps",
-    "intent",
-    "explanation",
-    "yes_classes",
-    "speed",
-    "command",
-)
+ROW_COLUMNS = tuple(c for c in AUDIT_COLUMNS if c not in ("past", "future"))
 
 
 @dataclass
@@ -177,7 +163,7 @@ class BatchAudit:
 
 def audit_batch(batch: pa.RecordBatch | pa.Table, audit_id: str, audited_at: datetime) -> BatchAudit:
     """The checks of every caption of ``batch`` (the store's ``captions`` columns
-    ``flags.AUDIT_COLUMNS``), each caption's in :data:`RULES` order: the rows
+    ``rules.AUDIT_COLUMNS``), each caption's in :data:`RULES` order: the rows
     ``flags.check_rows`` gives for each caption, as one table."""
     names = [c for c in ROW_COLUMNS if c in batch.schema.names]
     columns = [batch.column(c).to_pylist() for c in names]
@@ -193,25 +179,12 @@ def audit_batch(batch: pa.RecordBatch | pa.Table, audit_id: str, audited_at: dat
     out: dict[str, list[Any]] = {c: [] for c in _VARYING}
     flagged = flags = 0
     for row, m in zip(rows, motions, strict=True):
-        checks = _checks(row, m)
+        checks = checks_given(row, m)
         n_flags = sum(c.status == "flag" for c in checks)
         flags += n_flags
         flagged += n_flags > 0
         _append(out, row, checks, m)
     return BatchAudit(_table(out, audit_id, audited_at), len(rows), flagged, flags)
-
-
-def _checks(row: Mapping[str, Any], m: Motion | None) -> list[Check]:
-    """rules.audit_caption, given the motion."""
-    unmarked, missing = check_classes(row)
-    return [
-        check_speed(row, m),
-        check_command(row, m),
-        unmarked,
-        missing,
-        check_length(row),
-        check_other(row, m),
-    ]
 
 
 _VARYING = ("caption_id", "frame_key", "dataset", "split", "rule", "status", "detail", "evidence_json")

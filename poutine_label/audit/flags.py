@@ -32,23 +32,8 @@ from datetime import UTC, datetime
 from typing import Any
 
 from poutine_label.audit.pool import ChecksParts, audit_batches
-from poutine_label.audit.rules import RULES, RULES_HASH, RULES_VERSION, audit_caption
+from poutine_label.audit.rules import AUDIT_COLUMNS, RULES, RULES_HASH, RULES_VERSION, audit_caption
 from poutine_label.store import CaptionStore, arrow_batches, cap_memory
-
-AUDIT_COLUMNS = (
-    "caption_id",
-    "frame_key",
-    "dataset",
-    "split",
-    "past",
-    "future",
-    "speed_mps",
-    "intent",
-    "explanation",
-    "yes_classes",
-    "speed",
-    "command",
-)
 
 
 def new_audit_id() -> str:

@@ -434,9 +434,30 @@ def check_other(row: Mapping[str, Any], m: Motion | None = _MEASURE) -> Check:
     )
 
 
+# the captions columns the rules read (inspect audit selects them)
+AUDIT_COLUMNS = (
+    "caption_id",
+    "frame_key",
+    "dataset",
+    "split",
+    "past",
+    "future",
+    "speed_mps",
+    "intent",
+    "explanation",
+    "yes_classes",
+    "speed",
+    "command",
+)
+
+
 def audit_caption(row: Mapping[str, Any]) -> list[Check]:
     """Every rule's outcome for one caption row, in :data:`RULES` order."""
-    m = measure(row)  # once per caption: three rules read the same motion
+    return checks_given(row, measure(row))  # measured once per caption: three rules read the motion
+
+
+def checks_given(row: Mapping[str, Any], m: Motion | None) -> list[Check]:
+    """Every rule's outcome for one caption row whose trajectories measure ``m``, in :data:`RULES` order."""
     unmarked, missing = check_classes(row)
     return [
         check_speed(row, m),
