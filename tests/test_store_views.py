@@ -11,6 +11,8 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 
+from poutine_label.audit.rules import RULES, RULES_HASH
+from poutine_label.audit.summary import summarize
 from poutine_label.store import VIEWS, CaptionStore, StoreWriter
 from poutine_label.store.tables import CHECKS, FAILURES, FRAMES, REVIEWS
 from tests.test_store import caption
@@ -113,6 +115,7 @@ def _write_store(root, seed: int) -> CaptionStore:
             elif kind < 0.9:
                 audit_id = rng.choice(["audit-a", "audit-b", run])
                 at = _time(rng) if rng.random() > 0.15 else None  # a time the writer lost: NULLs sort last
+                rules_hash = rng.choice([RULES_HASH, "an-older-rule-set"])
                 target = rng.choice(ids)
                 with writer.group():
                     for rule in rng.sample(
@@ -124,7 +127,7 @@ def _write_store(root, seed: int) -> CaptionStore:
                                 CHECKS,
                                 caption_id=target,
                                 audit_id=audit_id,
-                                rules_hash="h",
+                                rules_hash=rules_hash,
                                 rule=rule,
                                 status=rng.choice(["pass", "flag", "skip"]),
                                 audited_at=at,
@@ -202,3 +205,42 @@ def test_the_stores_written_repeat_ids_in_every_way(tmp_path):
         seen["reviews"] += raw("reviews") > count("SELECT count(*) FROM reviews")
     assert all(seen.values()), seen
     assert set(PLAIN) | set(PLAIN_DERIVED) == set(VIEWS) - {"runs"}
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_summary_counts_what_the_plain_views_hold(tmp_path, seed):
+    """``inspect summary`` reads the parts its own way (the captions once, the checks grouped by
+    caption and audit): its counts are those of plain SQL over the plain views."""
+    store = _write_store(tmp_path / "s", seed)
+    con = store.connect()
+    _plain(con, store)
+
+    def one(sql: str, params: list | None = None) -> int:
+        return int(con.execute(sql, params or []).fetchall()[0][0])
+
+    got = summarize(store)
+    current = "SELECT caption_id FROM plain_current_captions"
+    checks = f"(SELECT * FROM plain_checks WHERE caption_id IN ({current}))"
+    assert got["captions"] == one("SELECT count(*) FROM plain_current_captions")
+    assert got["caption_attempts"] == one("SELECT count(*) FROM plain_captions")
+    assert got["failures"] == one("SELECT count(*) FROM plain_failures")
+    frames = con.execute("SELECT status, count(*) FROM plain_frames GROUP BY 1").fetchall()
+    assert got["frames"] == {status: n for status, n in frames}
+    audit = got["audit"]
+    assert audit["audited"] == one(f"SELECT count(DISTINCT caption_id) FROM {checks}")
+    assert audit["flagged"] == one(f"SELECT count(DISTINCT caption_id) FROM {checks} WHERE status = 'flag'")
+    complete = (
+        "SELECT caption_id FROM plain_checks WHERE rules_hash = ? GROUP BY 1 HAVING count(DISTINCT rule) >= ?"
+    )
+    stale = f"SELECT count(*) FROM plain_captions WHERE caption_id NOT IN ({complete})"
+    assert audit["stale"] == one(stale, [RULES_HASH, len(RULES)])
+    counts = dict(
+        ((rule, status), n)
+        for rule, status, n in con.execute(
+            f"SELECT rule, status, count(*) FROM {checks} GROUP BY 1, 2"
+        ).fetchall()
+    )
+    for rule in RULES:
+        assert audit["rules"][rule]["flagged"] == counts.get((rule, "flag"), 0), rule
+        assert audit["rules"][rule]["skipped"] == counts.get((rule, "skip"), 0), rule
+        assert audit["rules"][rule]["judged"] == counts.get((rule, "flag"), 0) + counts.get((rule, "pass"), 0)

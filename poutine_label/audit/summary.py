@@ -98,6 +98,7 @@ def summarize(store: CaptionStore) -> dict[str, Any]:
     }
 
 
+STATUSES = ("pass", "flag", "skip")  # a check's outcomes (audit.rules.Status)
 # a check's rule as one bit: a caption's latest audit is complete when its bits under the current
 # rules' hash are all set (``audit.flags.unaudited_sql`` counts its distinct rules: the same for
 # the rules a hash names, and a hash aggregate instead of a distinct one)
@@ -108,25 +109,29 @@ _RULE_BIT = (
 
 def audit_summary(store: CaptionStore, con: duckdb.DuckDBPyConnection, captions: int) -> dict[str, Any]:
     """Flag rates per rule and the share of current captions with at least one flag: one pass over
-    the checks of the stored captions (``s_captions``), grouped by caption and by rule."""
-    rules_hash = RULES_HASH
-    rows = con.execute(
-        "WITH c AS (SELECT k.caption_id, k.rule, k.status, k.rules_hash, s.current FROM checks k "
-        "JOIN s_captions s USING (caption_id)), "
-        "g AS (SELECT grouping(caption_id) AS by_rule, rule, status, bool_or(current) AS cur, "
-        f"bool_or(status = 'flag') AS flagged, bit_or({_RULE_BIT}) FILTER (rules_hash = ?) AS rules, "
-        "count(*) FILTER (current) AS n FROM c GROUP BY GROUPING SETS ((caption_id), (rule, status))) "
-        "SELECT by_rule, rule, status, sum(n), count(*) FILTER (cur), count(*) FILTER (cur AND flagged), "
-        "count(*) FILTER (rules = ?) FROM g GROUP BY ALL",
-        [rules_hash, (1 << len(RULES)) - 1],
-    ).fetchall()
-    audited = flagged = complete = 0
-    counts: dict[tuple[str, str], int] = {}
-    for by_rule, rule, status, n, cur, cur_flagged, full in rows:
-        if by_rule:  # grouping(caption_id) = 1: the (rule, status) set
-            counts[(rule, status)] = int(n)
-        else:
-            audited, flagged, complete = int(cur), int(cur_flagged), int(full)
+    the checks, grouped by caption and audit, then one row per caption joined with ``s_captions``."""
+    pairs = [(rule, status) for rule in RULES for status in STATUSES]
+    per_pair = ", ".join(
+        f"count(*) FILTER (rule = '{r}' AND status = '{st}') AS \"{r}.{st}\"" for r, st in pairs
+    )
+    fields = ", ".join(f'"{r}.{st}" := "{r}.{st}"' for r, st in pairs)
+    sums = ", ".join(f'sum((p.a)."{r}.{st}") FILTER (s.current)' for r, st in pairs)
+    row = fetch_row(
+        con,
+        # the checks of each caption and audit in one pass over the rows (the latest audit of a
+        # caption is then its audit of the largest key: the checks view's rule, without joining
+        # rows back to it), then one row per caption joined with the captions
+        "WITH pa AS (SELECT caption_id, audited_at, audit_id, bool_or(status = 'flag') AS flagged, "
+        f"bit_or({_RULE_BIT}) FILTER (rules_hash = ?) AS rules, {per_pair} FROM {SOURCE_PREFIX}checks "
+        "GROUP BY caption_id, audited_at, audit_id), "
+        f"per AS (SELECT caption_id, arg_max(struct_pack(flagged := flagged, rules := rules, {fields}), "
+        f"{views.AUDIT_KEY}) AS a FROM pa GROUP BY caption_id) "
+        "SELECT count(*) FILTER (s.current), count(*) FILTER (s.current AND (p.a).flagged), "
+        f"count(*) FILTER ((p.a).rules = ?), {sums} FROM per p JOIN s_captions s USING (caption_id)",
+        [RULES_HASH, (1 << len(RULES)) - 1],
+    )
+    audited, flagged, complete = (int(v) for v in row[:3])
+    counts = {pair: int(n or 0) for pair, n in zip(pairs, row[3:], strict=True)}
     attempts = int(fetch_row(con, "SELECT count(*) FROM s_captions")[0])
     stale = attempts - complete  # captions whose latest audit is missing, under other rules or incomplete
     rules = {}

@@ -115,13 +115,7 @@ def _view_sql(src: dict[str, str]) -> dict[str, str]:
             f"WHERE caption_id NOT IN ({answered})"
         ),
         "frames": views.latest(frames, "coalesce(frame_key, source)", "created_at DESC, run_id DESC"),
-        "checks": views.latest(
-            checks,
-            "caption_id",
-            "audited_at DESC, audit_id DESC",
-            candidates=views.checks_audited_more_than_once(checks),
-            ties=True,
-        ),
+        "checks": views.latest_audit(checks),
         "review_log": f"SELECT {no_row_name} FROM {reviews}",
         "reviews": views.latest(reviews, "caption_id, reviewer", "reviewed_at DESC, review_id DESC"),
         "flags": "SELECT * FROM checks WHERE status = 'flag'",

@@ -94,6 +94,33 @@ def checks_audited_more_than_once(src: str) -> str:
     )
 
 
+# an audit's place in the order "audited_at DESC, audit_id DESC" (NULLs last) as one comparable value
+AUDIT_KEY = (
+    "struct_pack(has_t := audited_at IS NOT NULL, t := coalesce(epoch_us(audited_at), 0), "
+    "has_a := audit_id IS NOT NULL, a := coalesce(audit_id, ''))"
+)
+
+
+def latest_audit(src: str, name: str = "") -> str:
+    """The rows of each caption's latest audit in ``src`` (a source with :data:`ROW_NAME`): what
+    ``rank() OVER (PARTITION BY caption_id ORDER BY audited_at DESC, audit_id DESC) = 1`` keeps.
+
+    Of the captions audited more than once (:func:`checks_audited_more_than_once`: after an
+    ``inspect audit --all``, every caption), the newest audit is one hash aggregate of
+    ``max(audit key)`` per caption and the rows are joined back to it; a window would sort every
+    check of them."""
+    cand, top = f"_cand{name}", f"_top{name}"
+    columns = "* EXCLUDE (filename, file_row_number)"
+    return (
+        f"WITH {cand} AS MATERIALIZED ({checks_audited_more_than_once(src)}), "
+        f"{top} AS MATERIALIZED (SELECT caption_id, max({AUDIT_KEY}) AS k FROM {src} "
+        f"WHERE hash(caption_id) IN (SELECT h FROM {cand}) GROUP BY 1) "
+        f"SELECT {columns} FROM {src} WHERE hash(caption_id) NOT IN (SELECT h FROM {cand}) UNION ALL "
+        f"SELECT s.{columns} FROM {src} s JOIN {top} USING (caption_id) "
+        f"WHERE hash(caption_id) IN (SELECT h FROM {cand}) AND {AUDIT_KEY} = {top}.k"
+    )
+
+
 def relabelled(captions_src: str) -> str:
     """Frames with more than one caption: only a re-label names another caption as its first."""
     return (
@@ -115,14 +142,7 @@ def current_captions(captions_src: str, checks_src: str) -> str:
     before = (*ctes, f"{captions} AS NOT MATERIALIZED ({body})")
     mine = f"(SELECT caption_id FROM {captions} WHERE hash({CURRENT_PARTITION}) IN (SELECT h FROM _cand_current))"
     their_checks = f"(SELECT * FROM {checks_src} WHERE caption_id IN {mine})"
-    audits = latest(
-        their_checks,
-        "caption_id",
-        "audited_at DESC, audit_id DESC",
-        candidates=checks_audited_more_than_once(their_checks),
-        ties=True,
-        name="_current_checks",
-    )
+    audits = latest_audit(their_checks, name="_current_checks")
     flagged = f"_flagged_current AS MATERIALIZED (SELECT caption_id FROM ({audits}) WHERE status = 'flag')"
     order = (
         "caption_id IN (SELECT caption_id FROM _flagged_current), "
