@@ -11,6 +11,7 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 
+from poutine_label.audit.queries import show_frame
 from poutine_label.audit.rules import RULES, RULES_HASH
 from poutine_label.audit.summary import summarize
 from poutine_label.store import VIEWS, CaptionStore, StoreWriter
@@ -244,3 +245,30 @@ def test_summary_counts_what_the_plain_views_hold(tmp_path, seed):
         assert audit["rules"][rule]["flagged"] == counts.get((rule, "flag"), 0), rule
         assert audit["rules"][rule]["skipped"] == counts.get((rule, "skip"), 0), rule
         assert audit["rules"][rule]["judged"] == counts.get((rule, "flag"), 0) + counts.get((rule, "pass"), 0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_show_frame_reads_the_frame_as_the_views_do(tmp_path, seed):
+    """``inspect show`` runs the views' SQL over one frame's rows: the same captions, current
+    caption, checks and failures as the views over the whole store."""
+    store = _write_store(tmp_path / "s", seed)
+    con = store.connect()
+    keys = [k for (k,) in con.execute("SELECT DISTINCT frame_key FROM captions").fetchall()]
+    assert keys
+    current = {c for (c,) in con.execute("SELECT caption_id FROM current_captions").fetchall()}
+    shown_by_id = show_frame(store, next(iter(current)))
+    assert shown_by_id["frame_key"] in keys
+    for key in keys:
+        shown = show_frame(store, key)
+        ids = sorted(c["caption_id"] for c in shown["captions"])
+        assert ids == sorted(
+            i for (i,) in con.execute("SELECT caption_id FROM captions WHERE frame_key = ?", [key]).fetchall()
+        )
+        assert {c["caption_id"] for c in shown["captions"] if c["current"]} == current & set(ids)
+        for c in shown["captions"]:
+            want = con.execute(
+                "SELECT rule, status, audit_id FROM checks WHERE caption_id = ?", [c["caption_id"]]
+            ).fetchall()
+            assert sorted((k["rule"], k["status"], k["audit_id"]) for k in c["checks"]) == sorted(want)
+        failures = con.execute("SELECT caption_id FROM failures WHERE frame_key = ?", [key]).fetchall()
+        assert sorted(f["caption_id"] for f in shown["failures"]) == sorted(i for (i,) in failures)

@@ -92,7 +92,7 @@ UNAUDITED_PARAMS = [RULES_HASH, len(RULES)]
 
 
 def unaudited_count(store: CaptionStore) -> int:
-    con = store.connect()
+    con = cap_memory(store.connect())
     return int(con.execute(unaudited_sql("count(*)"), UNAUDITED_PARAMS).fetchall()[0][0])
 
 

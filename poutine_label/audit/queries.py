@@ -19,7 +19,7 @@ from typing import Any
 from poutine_label.audit.rules import RULES
 from poutine_label.errors import ConfigError
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import CaptionStore, arrow_batches, cap_memory, fetch_row
+from poutine_label.store import SOURCE_PREFIX, CaptionStore, arrow_batches, cap_memory, fetch_row, view_sql
 
 GALLERIES = ("mixed", "flagged", "sample")  # the frames inspect report shows (audit/report.py)
 PAGE_ROWS = 50  # what a person reads at once: inspect flags and sample show one page by default
@@ -57,13 +57,16 @@ CAPTION_FIELDS = (
 )
 
 
-def checks_of(con: Any, caption_ids: list[str]) -> dict[str, list[dict[str, Any]]]:
-    """The latest audit's checks of each caption id, in rule order."""
+def checks_of(
+    con: Any, caption_ids: list[str], source: str = "SELECT * FROM checks"
+) -> dict[str, list[dict[str, Any]]]:
+    """The latest audit's checks of each caption id, in rule order (``source``: the view, or a query
+    that stands for it)."""
     if not caption_ids:
         return {}
     rows = con.execute(
         "SELECT caption_id, rule, status, severity, detail, evidence_json, audit_id, rules_hash "
-        "FROM checks WHERE list_contains(?, caption_id)",
+        f"FROM ({source}) WHERE list_contains(?, caption_id)",
         [caption_ids],
     ).fetchall()
     out: dict[str, list[dict[str, Any]]] = {}
@@ -91,9 +94,18 @@ def _records(con: Any, sql: str, params: list[Any]) -> list[dict[str, Any]]:
     return [dict(zip(names, row, strict=True)) for row in cursor.fetchall()]
 
 
+OTHER_SOURCES = {table: f"{SOURCE_PREFIX}{table}" for table in ("failures", "reviews")}  # unused by show
+
+
 def show_frame(store: CaptionStore, key: str) -> dict[str, Any]:
-    """One frame (by frame key or caption id): its inputs, every caption with its checks."""
-    con = store.connect()
+    """One frame (by frame key or caption id): its inputs, every caption with its checks.
+
+    The captions, current captions, checks and frame status are views that partition their rows
+    within a frame (a caption id, a frame key, a caption and its re-labels): the views' own SQL
+    (``store.view_sql``) over the frame's rows answers as the views do over the whole store,
+    without ranking all of it (``tests/test_store_views.py`` compares them). Failures come from
+    their view: a caption of any frame answers a failure."""
+    con = cap_memory(store.connect())
     if key.startswith("b2:"):
         found = con.execute("SELECT frame_key FROM captions WHERE caption_id = ?", [key]).fetchone()
         if found is None:
@@ -101,23 +113,37 @@ def show_frame(store: CaptionStore, key: str) -> dict[str, Any]:
         frame_key = found[0]
     else:
         frame_key = key
+    for table in ("captions", "frames"):
+        con.execute(
+            f"CREATE TEMP TABLE frame_{table} AS SELECT * FROM {SOURCE_PREFIX}{table} WHERE frame_key = ?",
+            [frame_key],
+        )
+    con.execute(
+        f"CREATE TEMP TABLE frame_checks AS SELECT * FROM {SOURCE_PREFIX}checks "
+        "WHERE caption_id IN (SELECT caption_id FROM frame_captions)"
+    )
+    frame = view_sql({table: f"frame_{table}" for table in ("captions", "frames", "checks")} | OTHER_SOURCES)
     fields = ", ".join(CAPTION_FIELDS)
     captions = _records(
         con,
-        f"SELECT {fields}, caption_id IN (SELECT caption_id FROM current_captions) AS current "
-        "FROM captions WHERE frame_key = ? ORDER BY model, coalesce(redo, 0), created_at",
-        [frame_key],
+        f"WITH cur AS ({frame['current_captions']}) "
+        f"SELECT {fields}, caption_id IN (SELECT caption_id FROM cur) AS current "
+        f"FROM ({frame['_captions']}) ORDER BY model, coalesce(redo, 0), created_at",
+        [],
     )
     if not captions:
-        status = con.execute("SELECT status, reason FROM frames WHERE frame_key = ?", [frame_key]).fetchone()
+        status = con.execute(
+            f"SELECT status, reason FROM ({frame['frames']}) WHERE frame_key = ?", [frame_key]
+        )
+        found_status = status.fetchone()
         hint = (
-            f"the frame was {status[0]} ({status[1]})"
-            if status
+            f"the frame was {found_status[0]} ({found_status[1]})"
+            if found_status
             else "check the key: dataset/split/scenario/frame"
         )
         raise ConfigError(f"no caption of frame {frame_key!r}", hint=hint)
-    checks = checks_of(con, [c["caption_id"] for c in captions])
-    failures = _records(
+    checks = checks_of(con, [c["caption_id"] for c in captions], frame["checks"])
+    failures = _records(  # the view: a failure is answered by a caption of any frame
         con,
         "SELECT caption_id, reason, detail, attempts, created_at FROM failures WHERE frame_key = ?",
         [frame_key],
@@ -204,7 +230,8 @@ def count_samples(store: CaptionStore, filters: Filters | None = None) -> int:
     """How many captions match the filters (the total a page of ``inspect sample`` is out of)."""
     filters = filters or Filters()
     where, params = filters.where()
-    return int(fetch_row(store.connect(), f"SELECT count(*) FROM {filters.view} c WHERE {where}", params)[0])
+    con = cap_memory(store.connect())
+    return int(fetch_row(con, f"SELECT count(*) FROM {filters.view} c WHERE {where}", params)[0])
 
 
 def iter_samples(

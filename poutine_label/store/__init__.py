@@ -96,7 +96,7 @@ class StoreWarning(UserWarning):
 SOURCE_PREFIX = "_rows_"
 
 
-def _view_sql(src: dict[str, str]) -> dict[str, str]:
+def view_sql(src: dict[str, str]) -> dict[str, str]:
     """Each view's SQL over its table's source (``views.latest``: one row per id without a window
     over every row), in the order they are created."""
     captions, failures, frames, checks, reviews = (
@@ -126,7 +126,7 @@ def _view_sql(src: dict[str, str]) -> dict[str, str]:
 # The views ``connect`` creates, the ones users query (``inspect sql``); the tables it registers
 # to stand for a table without parts (``_empty_*``, ``_columns_*``) are internal.
 VIEWS: tuple[str, ...] = tuple(
-    sorted((*(v for v in _view_sql({t: t for t in TABLES}) if v[0] != "_"), "runs"))
+    sorted((*(v for v in view_sql({t: t for t in TABLES}) if v[0] != "_"), "runs"))
 )
 
 
@@ -438,7 +438,7 @@ class CaptionStore:
                     source = _with_missing_columns(con, source, table)
             con.execute(f"CREATE VIEW {SOURCE_PREFIX}{table} AS SELECT * FROM {source}")
             sources[table] = f"{SOURCE_PREFIX}{table}"
-        for view, sql in _view_sql(sources).items():
+        for view, sql in view_sql(sources).items():
             con.execute(f"CREATE VIEW {view} AS {sql}")
         run_files = good_run_files(self.root)
         if run_files:
