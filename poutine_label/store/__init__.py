@@ -425,7 +425,8 @@ class CaptionStore:
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with the store's views."""
         con = duckdb.connect(":memory:")
-        con.execute("SET parquet_metadata_cache = true")  # the views read each footer once, not per scan
+        # DuckDB's footer cache stays off: it keeps every part's footer (about 0.1 MB a captions
+        # part), memory that grows with the store; a scan binds on one footer per layout anyway
         known_runs, hidden = known_run_ids(self.root), hidden_parts(self.root)  # once for all views
         sources = {}
         for table in TABLES:
