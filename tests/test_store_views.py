@@ -38,10 +38,12 @@ PLAIN = {
     f"(PARTITION BY caption_id, reviewer ORDER BY reviewed_at DESC, review_id DESC, {ROW}) = 1",
 }
 PLAIN_DERIVED = {
-    "flags": "SELECT * FROM plain_checks WHERE status = 'flag'",
+    "flags": "SELECT * FROM plain_checks WHERE status = 'flag' AND caption_id IS NOT NULL",
     "current_captions": "SELECT * FROM plain_captions QUALIFY row_number() OVER ("
     "PARTITION BY coalesce(base_caption_id, caption_id) "
-    "ORDER BY caption_id IN (SELECT caption_id FROM plain_flags), coalesce(redo, 0) DESC, "
+    # a flag row without a caption id flags no caption (with it, IN would be NULL for the others)
+    "ORDER BY caption_id IN (SELECT caption_id FROM plain_flags WHERE caption_id IS NOT NULL), "
+    "coalesce(redo, 0) DESC, "
     f"created_at DESC, run_id DESC, {ROW}) = 1",
 }
 
@@ -117,7 +119,7 @@ def _write_store(root, seed: int) -> CaptionStore:
                 audit_id = rng.choice(["audit-a", "audit-b", run])
                 at = _time(rng) if rng.random() > 0.15 else None  # a time the writer lost: NULLs sort last
                 rules_hash = rng.choice([RULES_HASH, "an-older-rule-set"])
-                target = rng.choice(ids)
+                target = rng.choice(ids) if rng.random() > 0.05 else None  # a check that lost its caption id
                 with writer.group():
                     for rule in rng.sample(
                         ["speed", "command", "other"], rng.randint(1, 3)

@@ -19,7 +19,15 @@ from typing import Any
 from poutine_label.audit.rules import RULES
 from poutine_label.errors import ConfigError
 from poutine_label.schemas import COMMAND_LABELS, CRITICAL_OBJECT_CLASSES, SPEED_LABELS
-from poutine_label.store import SOURCE_PREFIX, CaptionStore, arrow_batches, cap_memory, fetch_row, view_sql
+from poutine_label.store import (
+    SOURCE_PREFIX,
+    CaptionStore,
+    arrow_batches,
+    cap_memory,
+    fetch_row,
+    view_sql,
+    views,
+)
 
 GALLERIES = ("mixed", "flagged", "sample")  # the frames inspect report shows (audit/report.py)
 PAGE_ROWS = 50  # what a person reads at once: inspect flags and sample show one page by default
@@ -298,20 +306,57 @@ def iter_flags(
 ) -> Iterator[dict[str, Any]]:
     """The flags, by rule, frame and caption, from ``offset`` on, at most ``limit`` (None: all).
 
-    The page is chosen from the flags alone (DuckDB's top-N), then joined with its captions."""
+    A page (``limit``) is chosen from the flags' keys alone (DuckDB's top-N), then read for its
+    captions only; every row streams from one query."""
     where, params = query.where()
+    con = con or cap_memory(store.connect())
+    if limit is not None:
+        yield from _flag_page(con, where, params, limit, offset)
+        return
     page, page_params = _page(limit, offset)
-    order = "rule, frame_key, caption_id"
+    order = _FLAG_ORDER
     sql = (
-        "WITH page AS (SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, f.audit_id "
+        "WITH page AS MATERIALIZED (SELECT f.rule, f.severity, f.frame_key, f.caption_id, f.detail, f.audit_id "
         f"FROM flags f WHERE {where} ORDER BY {order}{page}) "
         "SELECT p.rule, p.severity, p.frame_key, p.caption_id, p.detail, c.speed, c.command, p.audit_id "
         "FROM page p JOIN (SELECT caption_id, speed, command FROM captions "
         "WHERE caption_id IN (SELECT caption_id FROM page)) c USING (caption_id) "
         f"ORDER BY {', '.join('p.' + c for c in order.split(', '))}"
     )
-    for rows in _batches(con or cap_memory(store.connect()), sql, [*params, *page_params]):
+    for rows in _batches(con, sql, [*params, *page_params]):
         yield from rows
+
+
+_FLAG_ORDER = "rule, frame_key, caption_id"
+
+
+def _flag_page(con: Any, where: str, params: list[Any], limit: int, offset: int) -> Iterator[dict[str, Any]]:
+    """One page of flags: the page's keys first (a top-N over three narrow columns: with the
+    details, the scan behind it did not fit in DuckDB's cap at 2.4 M captions), then the details
+    of those captions only, through the views' own SQL over their rows."""
+    keys = con.execute(
+        f"SELECT f.rule, f.frame_key, f.caption_id FROM flags f WHERE {where} ORDER BY {_FLAG_ORDER} LIMIT ? OFFSET ?",
+        [*params, limit, offset],
+    ).fetchall()
+    if not keys:
+        return
+    ids = sorted({caption_id for _, _, caption_id in keys})
+    mine = "(SELECT * FROM {table} WHERE list_contains($ids, caption_id))"
+    checks = views.latest_audit(mine.format(table=f"{SOURCE_PREFIX}checks"))
+    captions = views.first_captions(mine.format(table=f"{SOURCE_PREFIX}captions"))
+    rows = con.execute(
+        f"SELECT k.rule, k.severity, k.frame_key, k.caption_id, k.detail, c.speed, c.command, k.audit_id "
+        f"FROM ({checks}) k JOIN ({captions}) c USING (caption_id) WHERE k.status = 'flag' "
+        "ORDER BY k.rule, k.frame_key, k.caption_id",
+        {"ids": ids},
+    )
+    names = [d[0] for d in rows.description]
+    found: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows.fetchall():
+        record = dict(zip(names, row, strict=True))
+        found.setdefault((record["rule"], record["caption_id"]), []).append(record)
+    for rule, _, caption_id in keys:  # a rule that flagged a caption twice in one audit: both rows
+        yield found[(rule, caption_id)].pop(0)
 
 
 def list_flags(

@@ -118,7 +118,7 @@ def view_sql(src: dict[str, str]) -> dict[str, str]:
         "checks": views.latest_audit(checks),
         "review_log": f"SELECT {no_row_name} FROM {reviews}",
         "reviews": views.latest(reviews, "caption_id, reviewer", "reviewed_at DESC, review_id DESC"),
-        "flags": "SELECT * FROM checks WHERE status = 'flag'",
+        "flags": "SELECT * FROM checks WHERE status = 'flag' AND caption_id IS NOT NULL",  # flags of captions: IN (flags) is never NULL
         "current_captions": views.current_captions(captions, checks),
     }
 

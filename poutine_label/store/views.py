@@ -83,17 +83,6 @@ def first_captions(captions_src: str) -> str:
     return latest(captions_src, CAPTIONS_PARTITION, CAPTIONS_ORDER, keep_row_name=True)
 
 
-def checks_audited_more_than_once(src: str) -> str:
-    """Captions whose checks are not all of one audit (or lack its time or id): the candidates of the
-    ``checks`` view, which keeps every row of a caption's latest audit."""
-    return (
-        f"SELECT hash(caption_id) AS h FROM {src} GROUP BY 1 "
-        "HAVING min(audit_id) IS DISTINCT FROM max(audit_id) "
-        "OR min(audited_at) IS DISTINCT FROM max(audited_at) "
-        "OR count(audit_id) < count(*) OR count(audited_at) < count(*)"
-    )
-
-
 # an audit's place in the order "audited_at DESC, audit_id DESC" (NULLs last) as one comparable value
 AUDIT_KEY = (
     "struct_pack(has_t := audited_at IS NOT NULL, t := coalesce(epoch_us(audited_at), 0), "
@@ -105,19 +94,16 @@ def latest_audit(src: str, name: str = "") -> str:
     """The rows of each caption's latest audit in ``src`` (a source with :data:`ROW_NAME`): what
     ``rank() OVER (PARTITION BY caption_id ORDER BY audited_at DESC, audit_id DESC) = 1`` keeps.
 
-    Of the captions audited more than once (:func:`checks_audited_more_than_once`: after an
-    ``inspect audit --all``, every caption), the newest audit is one hash aggregate of
-    ``max(audit key)`` per caption and the rows are joined back to it; a window would sort every
-    check of them."""
-    cand, top = f"_cand{name}", f"_top{name}"
-    columns = "* EXCLUDE (filename, file_row_number)"
+    The newest audit of each caption is one hash aggregate (``max`` of the audit key), and the
+    rows are joined back to it: both spill past DuckDB's memory cap. A window would sort every
+    check; the candidate split of :func:`latest` (every caption is a candidate after an
+    ``inspect audit --all``) ran its two mark joins beside this join and did not fit in the cap
+    at 2.4 M captions."""
+    top = f"_top{name}"
     return (
-        f"WITH {cand} AS MATERIALIZED ({checks_audited_more_than_once(src)}), "
-        f"{top} AS MATERIALIZED (SELECT caption_id, max({AUDIT_KEY}) AS k FROM {src} "
-        f"WHERE hash(caption_id) IN (SELECT h FROM {cand}) GROUP BY 1) "
-        f"SELECT {columns} FROM {src} WHERE hash(caption_id) NOT IN (SELECT h FROM {cand}) UNION ALL "
-        f"SELECT s.{columns} FROM {src} s JOIN {top} USING (caption_id) "
-        f"WHERE hash(caption_id) IN (SELECT h FROM {cand}) AND {AUDIT_KEY} = {top}.k"
+        f"WITH {top} AS (SELECT caption_id, max({AUDIT_KEY}) AS k FROM {src} GROUP BY 1) "
+        f"SELECT s.* EXCLUDE (filename, file_row_number) FROM {src} s JOIN {top} "
+        f"ON s.caption_id IS NOT DISTINCT FROM {top}.caption_id WHERE {AUDIT_KEY} = {top}.k"
     )
 
 
